@@ -1,0 +1,104 @@
+"""Linear upwind-biased finite-volume reconstructions for the transport part F_∂ of eq. (1).
+
+Each state i moves with velocity ``v_i(x)``; its density obeys
+``∂ρ_i/∂t + ∂(v_i ρ_i)/∂x = 0`` (for the paper, v = (−k1, k2, 0), which is
+F_∂ = diag(k1 ∂x, −k2 ∂x, 0)). The flux through a face is ``v_face * ρ_face``,
+where ``ρ_face`` is a fixed linear combination of the cell averages on the
+upwind side of the face. Outside the domain the density is zero (the
+zero-inflow boundary of eq. (13)); mass that flows out through a boundary
+face leaves the domain and is reported.
+
+A scheme is one :class:`Scheme` entry in :data:`SCHEMES`; adding one is
+adding its stencil.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+
+@dataclass(frozen=True)
+class Scheme:
+    """Face reconstruction for a non-negative face velocity.
+
+    Attributes
+    ----------
+    name
+        Registry name used in specs (``discretization.scheme``).
+    stencil
+        ``{offset: coefficient}``: the face value between cells ``j`` and
+        ``j + 1`` is ``sum(c * rho[j + offset])`` when the flow goes from
+        ``j`` to ``j + 1``; the mirror image is used for the opposite sign.
+    order
+        Formal order of accuracy for smooth solutions.
+    description
+        One line for ``--help`` and docs.
+    """
+
+    name: str
+    stencil: dict[int, float]
+    order: int
+    description: str
+
+
+SCHEMES: dict[str, Scheme] = {
+    scheme.name: scheme
+    for scheme in (
+        Scheme("upwind1", {0: 1.0}, 1, "first-order upwind (diffusive: error ≈ |v| dx / 2)"),
+        Scheme(
+            "upwind3",
+            {-1: -1.0 / 6.0, 0: 5.0 / 6.0, 1: 2.0 / 6.0},
+            3,
+            "third-order upwind-biased (κ = 1/3)",
+        ),
+        Scheme(
+            "upwind5",
+            {-2: 2.0 / 60.0, -1: -13.0 / 60.0, 0: 47.0 / 60.0, 1: 27.0 / 60.0, 2: -3.0 / 60.0},
+            5,
+            "fifth-order upwind-biased",
+        ),
+    )
+}
+
+
+def transport_matrix(face_velocity: np.ndarray, dx: float, scheme: Scheme) -> sp.csr_matrix:
+    """Matrix ``T`` of the semi-discrete transport ``dρ/dt = T ρ`` for one state.
+
+    Parameters
+    ----------
+    face_velocity
+        ``(cells + 1,)`` velocity at every face, boundaries included.
+    dx
+        Cell width.
+    scheme
+        Face reconstruction.
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix
+        ``(cells, cells)`` matrix; its columns sum to zero except for the
+        cells whose mass can flow out through a boundary face.
+    """
+    cells = face_velocity.size - 1
+    # flux[f] = sum over (cell, coefficient) of face f; faces 0..cells
+    rows, cols, vals = [], [], []
+    for face, velocity in enumerate(face_velocity):
+        if velocity == 0.0:
+            continue
+        for offset, coefficient in scheme.stencil.items():
+            cell = face - 1 + offset if velocity > 0 else face - offset
+            if not 0 <= cell < cells:
+                continue  # zero density outside the domain
+            flux = velocity * coefficient / dx
+            if face - 1 >= 0:  # flux leaves the cell on the left of the face
+                rows.append(face - 1)
+                cols.append(cell)
+                vals.append(-flux)
+            if face < cells:  # and enters the cell on its right
+                rows.append(face)
+                cols.append(cell)
+                vals.append(flux)
+    return sp.csr_matrix((vals, (rows, cols)), shape=(cells, cells))

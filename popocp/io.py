@@ -1,0 +1,197 @@
+"""Reading problem specs (YAML, with line numbers for errors) and writing result files atomically."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import tempfile
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from popocp.errors import SpecError
+
+Path_ = tuple[str | int, ...]
+
+_OVERRIDE_TOKEN = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)|\[(\d+)\]")
+
+
+def format_path(path: Iterable[str | int]) -> str:
+    """``("states", 2, "initial")`` → ``"states[2].initial"``."""
+    out = ""
+    for part in path:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out
+
+
+def read_yaml(text: str, source: str) -> tuple[Any, dict[Path_, int]]:
+    """Parse YAML text and map every key path to its 1-based line.
+
+    Raises
+    ------
+    SpecError
+        On a YAML syntax error or a duplicate key.
+    """
+    try:
+        root = yaml.compose(text, Loader=yaml.SafeLoader)
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as error:
+        mark = getattr(error, "problem_mark", None)
+        problem = getattr(error, "problem", None) or str(error).splitlines()[0]
+        raise SpecError(f"invalid YAML: {problem}", source=source, line=None if mark is None else mark.line + 1) from None
+    lines: dict[Path_, int] = {}
+    if root is not None:
+        _record_lines(root, (), lines, source)
+    return data, lines
+
+
+def _record_lines(node: yaml.Node, path: Path_, lines: dict[Path_, int], source: str) -> None:
+    lines[path] = node.start_mark.line + 1
+    if isinstance(node, yaml.MappingNode):
+        seen = set()
+        for key_node, value_node in node.value:
+            key = key_node.value
+            if key in seen:
+                raise SpecError("duplicate key", source=source, path=format_path((*path, key)),
+                                line=key_node.start_mark.line + 1)
+            seen.add(key)
+            _record_lines(value_node, (*path, key), lines, source)
+    elif isinstance(node, yaml.SequenceNode):
+        for index, item in enumerate(node.value):
+            _record_lines(item, (*path, index), lines, source)
+
+
+def apply_overrides(data: dict, overrides: Mapping[str, Any] | Iterable[str], source: str) -> dict:
+    """Return a copy of ``data`` with ``key.path=value`` settings applied.
+
+    ``overrides`` is either a mapping ``{"discretization.cells": 200}`` or
+    strings ``"discretization.cells=200"`` (values parsed as YAML scalars).
+    List items are addressed as ``controls[0].max``.
+    """
+    data = json.loads(json.dumps(data))  # deep copy of plain data
+    items = overrides.items() if isinstance(overrides, Mapping) else (_split_override(o, source) for o in overrides)
+    for key, value in items:
+        tokens = [int(index) if index else name for name, index in _OVERRIDE_TOKEN.findall(key)]
+        if not tokens or format_path(tokens) != key.replace(" ", ""):
+            raise SpecError(f"cannot parse setting {key!r} (expected e.g. discretization.cells or controls[0].max)",
+                            source="--set")
+        target: Any = data
+        for depth, token in enumerate(tokens[:-1]):
+            try:
+                if isinstance(token, int):
+                    target = target[token]
+                else:
+                    target = target.setdefault(token, {})
+            except (IndexError, KeyError, TypeError, AttributeError):
+                raise SpecError("no such item", source="--set", path=format_path(tokens[: depth + 1])) from None
+        try:
+            target[tokens[-1]] = value
+        except (IndexError, TypeError):
+            raise SpecError("no such item", source="--set", path=key) from None
+    return data
+
+
+def _split_override(text: str, source: str) -> tuple[str, Any]:
+    key, sep, value = text.partition("=")
+    if not sep:
+        raise SpecError(f"setting {text!r} has no '=' (expected key.path=value)", source="--set")
+    try:
+        return key.strip(), yaml.safe_load(value)
+    except yaml.YAMLError:
+        raise SpecError(f"cannot parse the value of {key.strip()!r}", source="--set") from None
+
+
+def write_atomic(path: Path, data: bytes | str) -> None:
+    """Write a file so that readers see either the old or the complete new content."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = data.encode() if isinstance(data, str) else data
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(payload)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_json(path: Path, data: Mapping[str, Any]) -> None:
+    """Atomically write ``data`` as indented JSON."""
+    write_atomic(path, json.dumps(data, indent=2, default=_json_default) + "\n")
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"cannot serialise {type(value).__name__}")
+
+
+def write_npz(path: Path, **arrays: np.ndarray) -> None:
+    """Atomically write a compressed ``.npz`` file."""
+    import io as _io
+
+    buffer = _io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    write_atomic(path, buffer.getvalue())
+
+
+def write_controls_csv(path: Path, names: tuple[str, ...], horizon: float, controls: np.ndarray) -> None:
+    """Write ``t_start,t_end,<names>``, one row per control interval."""
+    intervals = controls.shape[0]
+    edges = np.linspace(0.0, horizon, intervals + 1)
+    rows = [",".join(("t_start", "t_end", *names))]
+    for k in range(intervals):
+        rows.append(",".join([f"{edges[k]:.12g}", f"{edges[k + 1]:.12g}", *(f"{v:.17g}" for v in controls[k])]))
+    write_atomic(path, "\n".join(rows) + "\n")
+
+
+def read_controls_csv(path: Path, names: tuple[str, ...], horizon: float, intervals: int) -> np.ndarray:
+    """Read a controls CSV written by :func:`write_controls_csv` (or by hand).
+
+    The header must be ``t_start,t_end`` followed by the spec's control names
+    (any order). Rows must tile ``[0, horizon]`` into the spec's intervals.
+
+    Raises
+    ------
+    SpecError
+        Naming the file and line for any mismatch.
+    """
+    source = str(path)
+    try:
+        lines = [line for line in Path(path).read_text().splitlines() if line.strip()]
+    except OSError as error:
+        raise SpecError(f"cannot read controls file: {error.strerror}", source=source) from None
+    if not lines:
+        raise SpecError("controls file is empty", source=source)
+    header = [h.strip() for h in lines[0].split(",")]
+    if header[:2] != ["t_start", "t_end"] or sorted(header[2:]) != sorted(names):
+        raise SpecError(f"header must be t_start,t_end,{','.join(names)} (got {','.join(header)})", source=source, line=1)
+    columns = [header.index(name) for name in names]
+    if len(lines) - 1 != intervals:
+        raise SpecError(f"has {len(lines) - 1} rows, the problem has {intervals} intervals", source=source)
+    edges = np.linspace(0.0, horizon, intervals + 1)
+    out = np.empty((intervals, len(names)))
+    for k, line in enumerate(lines[1:]):
+        fields = line.split(",")
+        try:
+            values = [float(f) for f in fields]
+        except ValueError:
+            raise SpecError("non-numeric value", source=source, line=k + 2) from None
+        if len(values) != len(header):
+            raise SpecError(f"expected {len(header)} values, got {len(values)}", source=source, line=k + 2)
+        if not np.allclose(values[:2], edges[k : k + 2], atol=1e-9 * max(horizon, 1.0)):
+            raise SpecError(f"interval [{values[0]}, {values[1]}] does not match [{edges[k]:.6g}, {edges[k + 1]:.6g}]",
+                            source=source, line=k + 2)
+        out[k] = [values[c] for c in columns]
+    if not np.all(np.isfinite(out)):
+        raise SpecError("controls must be finite", source=source)
+    return out

@@ -1,0 +1,44 @@
+# Milutinović & Lima, "Modeling and Optimal Centralized Control of a
+# Large-Size Robotic Population", IEEE T-RO 22(6), 2006, Section III.
+# Three behaviours (move left, move right, stop) on X = [0, 5]; maximise the
+# mass of stopped robots weighted by w3 at T = 3 h, eq. (15) with ε = 1e-7.
+# This variant uses eq. (9) EXACTLY AS PRINTED: w3 = exp(-(x-1.75)²/0.01)/sqrt(0.01),
+# peak value 10, which is sqrt(π) times the normalised weight; the optimum is then
+# J ≈ 2.47, not the reported 1.3920 (see milutinovic_lima_2006.yaml).
+name: milutinovic_lima_2006_printed
+description: Paper's problem with w3 exactly as printed in eq. (9) (peak 10, optimum about 2.47).
+parameters:
+  k1: 0.5      # speed to the left (length/h)
+  k2: 0.25     # speed to the right
+domain:
+  x: [0, 5]
+horizon: 3.0
+intervals: 100
+epsilon: 1.0e-7
+states:
+  - name: left
+    velocity: -k1
+  - name: right
+    velocity: k2
+  - name: stop
+    velocity: 0
+    initial: exp(-(x - 2.5)**2 / 0.02) / sqrt(0.02 * pi) if 2 < x < 3 else 0     # eq. (8)
+    weight: exp(-(x - 1.75)**2 / 0.01) / sqrt(0.01) if 1.25 < x < 2.25 else 0  # eq. (9) as printed
+controls:      # u_i is the rate of switching *into* state i (the columns of eq. (2))
+  - {name: u1, min: 0, max: 2, guess: 0.5}
+  - {name: u2, min: 0, max: 2, guess: 0.5}
+  - {name: u3, min: 0, max: 2, guess: 0.5}
+transitions:
+  - {from: right, to: left, rate: u1}
+  - {from: stop, to: left, rate: u1}
+  - {from: left, to: right, rate: u2}
+  - {from: stop, to: right, rate: u2}
+  - {from: left, to: stop, rate: u3}
+  - {from: right, to: stop, rate: u3}
+discretization:
+  cells: 100
+  scheme: upwind5
+transcription:
+  method: reduced
+multistart:
+  shifts: [-3, 3]
