@@ -1,0 +1,88 @@
+"""The condensed (reduced-space) transcription: Ipopt on the controls only, with exact derivatives."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from popocp.direct.base import DirectSolution, ipopt_options, summarise
+from popocp.reduced import ReducedProblem
+
+
+class _NumpyFunction(ca.Callback):
+    """A CasADi function evaluated by numpy code (optionally with a Jacobian function)."""
+
+    def __init__(self, name: str, inputs: list[ca.Sparsity], outputs: list[ca.Sparsity],
+                 evaluate: Callable[..., list], jacobian: Callable[[str], ca.Function] | None = None):
+        ca.Callback.__init__(self)
+        self._inputs, self._outputs, self._evaluate, self._jacobian = inputs, outputs, evaluate, jacobian
+        self.construct(name, {})
+
+    def get_n_in(self) -> int:
+        return len(self._inputs)
+
+    def get_n_out(self) -> int:
+        return len(self._outputs)
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return self._inputs[i]
+
+    def get_sparsity_out(self, i: int) -> ca.Sparsity:
+        return self._outputs[i]
+
+    def eval(self, arguments: list) -> list:
+        return self._evaluate(*[np.asarray(a) for a in arguments])
+
+    def has_jacobian(self) -> bool:
+        return self._jacobian is not None
+
+    def get_jacobian(self, name: str, inames: list, onames: list, opts: dict) -> ca.Function:
+        return self._jacobian(name)
+
+
+class ReducedSpace:
+    """Ipopt on ``min −J^ε(u)`` over the control box; derivatives from the discrete adjoint."""
+
+    name = "reduced"
+
+    def solve(self, problem: ReducedProblem, guess: np.ndarray, ipopt_user: Mapping[str, Any],
+              verbose: bool) -> DirectSolution:
+        shape = guess.shape
+        n = guess.size
+        dense = ca.Sparsity.dense
+        x_sp, scalar, empty = dense(n, 1), dense(1, 1), dense(0, 1)
+
+        def u(x: np.ndarray) -> np.ndarray:
+            return x.reshape(shape)
+
+        def gradient(x: np.ndarray) -> np.ndarray:
+            return -problem.gradient(u(x)).reshape(-1, 1)
+
+        keep: list = []  # the callbacks must outlive the solver
+
+        def jacobian(name: str) -> ca.Function:
+            function = _NumpyFunction(name, [x_sp, scalar], [dense(1, n)], lambda x, f: [gradient(x).T])
+            keep.append(function)
+            return function
+
+        objective = _NumpyFunction("f", [x_sp], [scalar], lambda x: [-problem.objective(u(x))], jacobian)
+        grad_f = _NumpyFunction("grad_f", [x_sp, empty], [scalar, x_sp],
+                                lambda x, p: [-problem.objective(u(x)), gradient(x)])
+        hess_lag = _NumpyFunction(
+            "hess_lag", [x_sp, empty, scalar, empty], [ca.Sparsity.upper(n)],
+            lambda x, p, lam_f, lam_g: [ca.triu(ca.DM(-lam_f.item() * problem.hessian(u(x))))],
+        )
+        x = ca.MX.sym("u", n)
+        options = {**ipopt_options(ipopt_user, verbose), "grad_f": grad_f, "hess_lag": hess_lag}
+        solver = ca.nlpsol("popocp_reduced", "ipopt", {"x": x, "f": objective(x)}, options)
+        lower = np.broadcast_to(problem.discretization.model.control_lower, shape).ravel()
+        upper = np.broadcast_to(problem.discretization.model.control_upper, shape).ravel()
+        solution = solver(x0=np.clip(guess, lower.reshape(shape), upper.reshape(shape)).ravel(), lbx=lower, ubx=upper)
+        controls = np.clip(np.asarray(solution["x"]).reshape(shape), lower.reshape(shape), upper.reshape(shape))
+        status, success, iterations, stats = summarise(solver)
+        multipliers = -problem.adjoint(controls)[1:]
+        del keep
+        return DirectSolution(controls, status, success, iterations, multipliers, "discrete adjoint", stats)

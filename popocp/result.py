@@ -1,0 +1,138 @@
+"""The outcome of a solve: controls, densities, costs, diagnostics; saving and plotting."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from popocp import __version__
+from popocp.io import write_controls_csv, write_json, write_npz
+from popocp.spec import Problem
+from popocp.switching import switching_times
+
+
+@dataclass(frozen=True)
+class Start:
+    """One start of a multi-start solve."""
+
+    label: str
+    J_eps: float
+    status: str
+    iterations: int
+
+
+@dataclass(frozen=True)
+class Result:
+    """A solved (or attempted) problem, like :class:`scipy.optimize.OptimizeResult`.
+
+    Attributes
+    ----------
+    success, status, message
+        Whether the solver converged, its status string and a one-line message.
+    controls
+        ``(K, C)`` controls, constant on each interval.
+    rho
+        ``(N, K + 1, M)`` cell averages at the interval boundaries ``t``.
+    J, J_eps
+        Eq. (3) and eq. (15) on the solve grid.
+    J_fine
+        J of the same controls re-simulated on ``fine_cells`` cells.
+    multipliers
+        ``(K, N*M)`` multipliers of the dynamics constraints (see
+        :class:`popocp.direct.DirectSolution` for the convention).
+    cost_history
+        ``(iterations + 1, 2)`` columns J and J^ε per iteration (indirect method), or None.
+    """
+
+    problem: Problem
+    method: str
+    transcription: str
+    success: bool
+    status: str
+    message: str
+    controls: np.ndarray
+    x: np.ndarray
+    t: np.ndarray
+    rho: np.ndarray
+    J: float
+    J_eps: float
+    J_fine: float
+    fine_cells: int
+    iterations: int
+    wall_time_s: float
+    mass_out: float
+    min_density: float
+    steps_per_interval: int
+    multipliers: np.ndarray = field(repr=False)
+    multipliers_source: str = ""
+    starts: tuple[Start, ...] = ()
+    winner: str = ""
+    cost_history: np.ndarray | None = field(default=None, repr=False)
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def switching_times(self) -> dict[str, list[float]]:
+        """Control name → switching times in hours (see :func:`popocp.switching.switching_times`)."""
+        return {
+            c.name: switching_times(self.controls[:, i], c.lower, c.upper, self.problem.interval)
+            for i, c in enumerate(self.problem.controls)
+        }
+
+    def summary(self) -> dict[str, Any]:
+        """The content of ``summary.json``."""
+        return {
+            "problem": self.problem.name,
+            "J": self.J,
+            "J_eps": self.J_eps,
+            "J_fine": self.J_fine,
+            "status": self.status,
+            "success": self.success,
+            "message": self.message,
+            "iterations": self.iterations,
+            "wall_time_s": self.wall_time_s,
+            "switching_times": self.switching_times,
+            "grid": {"cells": int(self.x.size), "scheme": self.extra.get("scheme", self.problem.scheme),
+                     "fine_cells": self.fine_cells, "rk4_steps_per_interval": self.steps_per_interval},
+            "method": self.method,
+            "transcription": self.transcription,
+            "mass_out": self.mass_out,
+            "min_density": self.min_density,
+            "multipliers_source": self.multipliers_source,
+            "starts": [s.__dict__ for s in self.starts],
+            "winning_start": self.winner,
+            "spec": self.problem.source,
+            "spec_sha256": self.problem.sha256,
+            "popocp_version": __version__,
+            **{k: v for k, v in self.extra.items() if k != "scheme"},
+        }
+
+    def save(self, directory: str | Path, figures: bool = True) -> Path:
+        """Write ``summary.json``, ``controls.csv``, ``density.npz`` (and PNG figures) atomically."""
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        write_controls_csv(directory / "controls.csv", self.problem.control_names, self.problem.horizon, self.controls)
+        arrays = {"x": self.x, "t": self.t, "rho": self.rho, "states": np.array(self.problem.state_names),
+                  "multipliers": self.multipliers}
+        if self.cost_history is not None:
+            arrays["cost_history"] = self.cost_history
+        write_npz(directory / "density.npz", **arrays)
+        if figures:
+            from popocp import plots
+
+            plots.save_figures(self, directory)
+        write_json(directory / "summary.json", self.summary())
+        return directory
+
+    def plot(self):
+        """Controls (like the paper's Fig. 3) and density snapshots (Figs. 4-5); returns the figure."""
+        from popocp import plots
+
+        return plots.overview(self)
+
+    def snapshot_indices(self, fractions: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)) -> list[int]:
+        """Indices into ``t`` nearest to the given fractions of T (0.6, 1.2, 1.8, 2.4, 3 h for the paper)."""
+        return [int(np.argmin(np.abs(self.t - f * self.problem.horizon))) for f in fractions]

@@ -1,0 +1,151 @@
+"""``solve``: discretise, transcribe, run Ipopt from one or several starts, and evaluate the winner."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from popocp.direct import TRANSCRIPTIONS
+from popocp.reduced import ReducedProblem
+from popocp.result import Result, Start
+from popocp.spec import Problem
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """J, J^ε, densities and audits of one control on one grid."""
+
+    J: float
+    J_eps: float
+    states: np.ndarray
+    mass_out: float
+    min_density: float
+
+
+def reduced_problem(problem: Problem, cells: int | None = None, courant: float | None = None) -> ReducedProblem:
+    """The discretised problem on the spec's grid (or on ``cells`` cells)."""
+    disc = problem.discretize(cells=cells)
+    if problem.steps_per_interval is not None and cells is None:
+        steps = problem.steps_per_interval
+    else:
+        steps = disc.rk4_steps(problem.interval) if courant is None else disc.rk4_steps(problem.interval, courant)
+    return ReducedProblem(disc, problem.intervals, problem.horizon, problem.epsilon, steps)
+
+
+def evaluate(reduced: ReducedProblem, controls: np.ndarray) -> Evaluation:
+    """Simulate ``controls`` and audit the densities (mass that left the domain, undershoot)."""
+    states = reduced.forward(controls)
+    disc = reduced.discretization
+    mass = disc.mass(states)
+    J = reduced.terminal_value(states)
+    return Evaluation(J, J - reduced.penalty(controls), states, float(mass[0] - mass[-1]), float(np.min(states)))
+
+
+def fine_value(problem: Problem, controls: np.ndarray) -> tuple[float, int]:
+    """J of ``controls`` re-simulated on a grid ``fine_factor`` times finer; returns ``(J_fine, cells)``."""
+    cells = problem.cells * problem.fine_factor
+    return evaluate(reduced_problem(problem, cells=cells), controls).J, cells
+
+
+def starting_guesses(problem: Problem) -> list[tuple[str, np.ndarray]]:
+    """The spec's guess (or controls CSV) and ``multistart.random`` uniform random guesses."""
+    guesses = [("controls csv" if problem.initial_guess is not None else "spec guess", problem.default_guess())]
+    rng = np.random.default_rng(problem.seed)
+    lower = np.array([c.lower for c in problem.controls])
+    upper = np.array([c.upper for c in problem.controls])
+    for i in range(problem.multistart_random):
+        guesses.append((f"random {i + 1} (seed {problem.seed})",
+                        rng.uniform(lower, upper, size=(problem.intervals, len(problem.controls)))))
+    return guesses
+
+
+def shifted(controls: np.ndarray, shift: int) -> np.ndarray:
+    """The schedule moved by ``shift`` intervals, repeating the edge values."""
+    index = np.clip(np.arange(controls.shape[0]) - shift, 0, controls.shape[0] - 1)
+    return controls[index]
+
+
+def solve(
+    problem: Problem,
+    method: str = "direct",
+    *,
+    guess: np.ndarray | None = None,
+    verbose: bool = False,
+    announce: Callable[[str], None] | None = None,
+) -> Result:
+    """Solve a problem.
+
+    Parameters
+    ----------
+    problem
+        From :func:`popocp.load`.
+    method
+        ``"direct"``: the spec's transcription (``transcription.method``) and Ipopt.
+    guess
+        ``(K, C)`` initial controls; replaces the spec's guess.
+    verbose
+        Let Ipopt print its iterations.
+    announce
+        Called with a one-line message before each start (the CLI prints them).
+
+    Returns
+    -------
+    Result
+        The best of all starts by J^ε; ``result.starts`` lists every start.
+    """
+    if method != "direct":
+        raise ValueError(f"unknown method {method!r} (available: 'direct')")
+    clock = time.perf_counter()
+    reduced = reduced_problem(problem)
+    transcription = TRANSCRIPTIONS[problem.transcription]()
+    guesses = [("given guess", np.asarray(guess, dtype=float))] if guess is not None else starting_guesses(problem)
+    starts: list[Start] = []
+    best = None
+
+    def run(label: str, start: np.ndarray) -> None:
+        nonlocal best
+        if announce:
+            announce(f"start '{label}' ({transcription.name}, {problem.cells} cells, {problem.scheme})")
+        solution = transcription.solve(reduced, start, problem.ipopt_options, verbose)
+        evaluation = evaluate(reduced, solution.controls)
+        starts.append(Start(label, evaluation.J_eps, solution.status, solution.iterations))
+        if best is None or evaluation.J_eps > best[2].J_eps + 1e-12:
+            best = (label, solution, evaluation)
+
+    for label, start in guesses:
+        run(label, start)
+    first_best = best[1].controls
+    for shift in problem.multistart_shifts:
+        run(f"best shifted by {shift:+d} intervals", shifted(first_best, shift))
+    label, solution, evaluation = best
+    J_fine, fine_cells = fine_value(problem, solution.controls)
+    disc = reduced.discretization
+    n_states, cells = problem.model.n_states, disc.grid.cells
+    return Result(
+        problem=problem,
+        method=method,
+        transcription=transcription.name,
+        success=solution.success,
+        status=solution.status,
+        message=f"Ipopt: {solution.status} after {solution.iterations} iterations (start '{label}')",
+        controls=solution.controls,
+        x=disc.grid.centers,
+        t=np.linspace(0.0, problem.horizon, problem.intervals + 1),
+        rho=evaluation.states.reshape(-1, n_states, cells).transpose(1, 0, 2),
+        J=evaluation.J,
+        J_eps=evaluation.J_eps,
+        J_fine=J_fine,
+        fine_cells=fine_cells,
+        iterations=sum(s.iterations for s in starts),
+        wall_time_s=time.perf_counter() - clock,
+        mass_out=evaluation.mass_out,
+        min_density=evaluation.min_density,
+        steps_per_interval=reduced.steps,
+        multipliers=solution.multipliers,
+        multipliers_source=solution.multipliers_source,
+        starts=tuple(starts),
+        winner=label,
+    )
