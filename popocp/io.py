@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import re
@@ -18,13 +19,19 @@ from popocp.errors import SpecError
 Path_ = tuple[str | int, ...]
 
 _OVERRIDE_TOKEN = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)|\[(\d+)\]")
+_PLAIN_KEY = re.compile(r"[^\s.\[\]'\"]+")
 
 
 def format_path(path: Iterable[str | int]) -> str:
     """``("states", 2, "initial")`` → ``"states[2].initial"``."""
     out = ""
     for part in path:
-        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+        if isinstance(part, int):
+            out += f"[{part}]"
+        elif not (isinstance(part, str) and _PLAIN_KEY.fullmatch(part) and part.isprintable()):
+            out += f"[{part!r}]"  # keeps the message on one line (keys with newlines, dots, ...)
+        else:
+            out += f".{part}" if out else part
     return out
 
 
@@ -39,13 +46,19 @@ def read_yaml(text: str, source: str) -> tuple[Any, dict[Path_, int]]:
     try:
         root = yaml.compose(text, Loader=yaml.SafeLoader)
         data = yaml.safe_load(text)
+        lines: dict[Path_, int] = {}
+        if root is not None:
+            _record_lines(root, (), lines, source)
     except yaml.YAMLError as error:
         mark = getattr(error, "problem_mark", None)
         problem = getattr(error, "problem", None) or str(error).splitlines()[0]
         raise SpecError(f"invalid YAML: {problem}", source=source, line=None if mark is None else mark.line + 1) from None
-    lines: dict[Path_, int] = {}
-    if root is not None:
-        _record_lines(root, (), lines, source)
+    except SpecError:
+        raise
+    except RecursionError:
+        raise SpecError("invalid YAML: nested too deeply", source=source) from None
+    except ValueError as error:  # e.g. an integer with more than 4300 digits
+        raise SpecError(f"invalid YAML: {str(error).split(';')[0]}", source=source) from None
     return data, lines
 
 
@@ -72,7 +85,7 @@ def apply_overrides(data: dict, overrides: Mapping[str, Any] | Iterable[str], so
     strings ``"discretization.cells=200"`` (values parsed as YAML scalars).
     List items are addressed as ``controls[0].max``.
     """
-    data = json.loads(json.dumps(data))  # deep copy of plain data
+    data = copy.deepcopy(data)  # YAML data may hold dates etc. that JSON cannot
     items = overrides.items() if isinstance(overrides, Mapping) else (_split_override(o, source) for o in overrides)
     for key, value in items:
         tokens = [int(index) if index else name for name, index in _OVERRIDE_TOKEN.findall(key)]
@@ -103,6 +116,13 @@ def _split_override(text: str, source: str) -> tuple[str, Any]:
         return key.strip(), yaml.safe_load(value)
     except yaml.YAMLError:
         raise SpecError(f"cannot parse the value of {key.strip()!r}", source="--set") from None
+
+
+def read_error(error: OSError | ValueError) -> str:
+    """One-line reason why a file could not be read as text."""
+    if isinstance(error, UnicodeDecodeError):
+        return f"not UTF-8 text (byte {error.start})"
+    return (error.strerror if isinstance(error, OSError) else None) or str(error).splitlines()[0]
 
 
 def write_atomic(path: Path, data: bytes | str) -> None:
@@ -168,8 +188,8 @@ def read_controls_csv(path: Path, names: tuple[str, ...], horizon: float, interv
     source = str(path)
     try:
         lines = [line for line in Path(path).read_text().splitlines() if line.strip()]
-    except OSError as error:
-        raise SpecError(f"cannot read controls file: {error.strerror}", source=source) from None
+    except (OSError, ValueError) as error:  # ValueError: not UTF-8, or a NUL in the path
+        raise SpecError(f"cannot read controls file: {read_error(error)}", source=source) from None
     if not lines:
         raise SpecError("controls file is empty", source=source)
     header = [h.strip() for h in lines[0].split(",")]

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import warnings
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -28,7 +29,7 @@ from popocp.discretize.mol import Discretization
 from popocp.discretize.schemes import SCHEMES
 from popocp.errors import SpecError
 from popocp.expr import Expression, ExpressionError, parse_expression
-from popocp.io import apply_overrides, format_path, read_controls_csv, read_yaml
+from popocp.io import apply_overrides, format_path, read_controls_csv, read_error, read_yaml
 from popocp.model import PopulationModel, Transition
 
 TRANSCRIPTIONS = ("reduced", "multiple_shooting")
@@ -171,8 +172,8 @@ def load(path: str | Path, settings: Mapping[str, Any] | Iterable[str] = ()) -> 
     source = str(path)
     try:
         text = Path(path).read_text()
-    except OSError as error:
-        raise SpecError(f"cannot read spec: {error.strerror}", source=source) from None
+    except (OSError, ValueError) as error:  # ValueError: not UTF-8, or a NUL in the path
+        raise SpecError(f"cannot read spec: {read_error(error)}", source=source) from None
     data, lines = read_yaml(text, source)
     data = apply_overrides(data, settings, source) if settings else data
     return build_problem(data, source, lines)
@@ -199,6 +200,7 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[tuple, int] 
 
     if not isinstance(data, dict):
         raise fail((), "a spec must be a mapping of keys to values")
+    _check_plain(data, fail)
     validator = jsonschema.Draft202012Validator(_schema())
     errors = sorted(validator.iter_errors(data), key=lambda e: (len(e.absolute_path), list(map(str, e.absolute_path))))
     if errors:
@@ -315,6 +317,24 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[tuple, int] 
     )
     _warn_about_mass(problem)
     return problem
+
+
+def _check_plain(data: dict, fail) -> None:
+    """Reject what YAML allows but a spec never means: non-string keys, numbers that are not finite floats."""
+    stack: list[tuple[tuple, Any]] = [((), data)]
+    while stack:
+        path, value = stack.pop()
+        if isinstance(value, dict):
+            for key in value:
+                if not isinstance(key, str):
+                    raise fail((*path, str(key)), f"key {key!r} must be a string (quote it)")
+            stack.extend(((*path, k), v) for k, v in reversed(value.items()))
+        elif isinstance(value, list):
+            stack.extend(((*path, i), v) for i, v in reversed(list(enumerate(value))))
+        elif isinstance(value, int) and not isinstance(value, bool) and not abs(value) <= 1.7976931348623157e308:
+            raise fail(path, "number too large for a float")
+        elif isinstance(value, float) and not math.isfinite(value):
+            raise fail(path, f"must be a finite number, got {value}")
 
 
 def _schema_message(error: jsonschema.ValidationError) -> str:

@@ -1,0 +1,123 @@
+"""Command line: ``popocp solve | convergence``.
+
+Exit codes: 0 solved, 1 the solver did not converge (files are still
+written and ``status`` says why), 2 bad input (one line on stderr).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+
+from popocp import __version__
+from popocp.errors import SpecError
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="popocp", description="Optimal control of robot populations via their density PDE.")
+    parser.add_argument("--version", action="version", version=f"popocp {__version__}")
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    def common(sub: argparse.ArgumentParser) -> None:
+        sub.add_argument("spec", type=Path, help="problem spec (YAML)")
+        sub.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
+                         help="override a spec value, e.g. discretization.cells=200 or solver.ipopt.max_iter=50")
+
+    solve = commands.add_parser("solve", help="solve a problem and write summary.json, controls.csv, density.npz, figures")
+    common(solve)
+    solve.add_argument("-o", "--output", type=Path, help="output directory (default: runs/<problem name>)")
+    solve.add_argument("--method", choices=["direct"], default="direct", help="solution method")
+    solve.add_argument("--guess", type=Path, metavar="CONTROLS.csv", help="initial guess (replaces the spec's)")
+    solve.add_argument("--quiet", action="store_true", help="do not show Ipopt's iterations")
+    solve.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+
+    conv = commands.add_parser("convergence", help="J and switching times against cells for each scheme")
+    common(conv)
+    conv.add_argument("--cells", type=int, nargs="+", help="cell counts (default: 50 100 200 400)")
+    conv.add_argument("--schemes", nargs="+", help="schemes (default: upwind1 upwind3 upwind5)")
+    conv.add_argument("-o", "--output", type=Path, help="output directory (default: runs/<problem name>-convergence)")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``popocp`` console script."""
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    warnings.showwarning = _one_line_warning
+    args = _parser().parse_args(argv)
+    try:
+        return {"solve": _solve, "convergence": _convergence}[args.command](args)
+    except SpecError as error:
+        print(f"popocp: error: {error}", file=sys.stderr)
+        return 2
+
+
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"popocp: warning: {message}", file=sys.stderr)
+
+
+def _load(args):
+    from popocp.spec import load
+
+    return load(args.spec, args.settings)
+
+
+def _solve(args) -> int:
+    from popocp.io import read_controls_csv
+    from popocp.solve import solve
+
+    problem = _load(args)
+    guess = None
+    if args.guess is not None:
+        guess = read_controls_csv(args.guess, problem.control_names, problem.horizon, problem.intervals)
+    result = solve(problem, args.method, guess=guess, verbose=not args.quiet,
+                   announce=lambda message: print(f"popocp: {message}", flush=True))
+    directory = result.save(args.output or Path("runs") / problem.name, figures=not args.no_figures)
+    print(_summary_text(result, directory))
+    return 0 if result.success else 1
+
+
+def _summary_text(result, directory: Path) -> str:
+    lines = [
+        "",
+        f"problem      {result.problem.name}  ({result.method}/{result.transcription}, "
+        f"{result.x.size} cells, {result.problem.scheme}, {result.problem.intervals} intervals)",
+        f"status       {result.status}  ({'success' if result.success else 'NOT CONVERGED'})",
+        f"J            {result.J:.6f}",
+        f"J_eps        {result.J_eps:.6f}",
+        f"J_fine       {result.J_fine:.6f}  ({result.fine_cells} cells)",
+        f"iterations   {result.iterations}  (winning start: {result.winner})",
+        f"wall time    {result.wall_time_s:.1f} s",
+        f"mass out     {result.mass_out:.3g}   min density {result.min_density:.3g}",
+    ]
+    for name, times in result.switching_times.items():
+        lines.append(f"switches     {name}: {', '.join(f'{t:.3f} h' for t in times) or 'none'}")
+    lines.append(f"written to   {directory}")
+    return "\n".join(lines)
+
+
+def _convergence(args) -> int:
+    from popocp.convergence import DEFAULT_CELLS, convergence, format_table
+    from popocp.io import write_atomic, write_json
+
+    problem = _load(args)
+    cells = args.cells or list(DEFAULT_CELLS)
+    if any(c < 1 for c in cells) or sorted(cells) != cells:
+        raise SpecError("--cells must be positive and increasing", source="command line")
+    schemes = args.schemes or ["upwind1", "upwind3", "upwind5"]
+    rows = convergence(problem, cells, schemes, announce=lambda m: print(f"popocp: {m}", flush=True))
+    table = format_table(rows)
+    print(table)
+    directory = args.output or Path("runs") / f"{problem.name}-convergence"
+    write_atomic(directory / "convergence.md", table + "\n")
+    write_json(directory / "convergence.json", {"spec": str(args.spec), "rows": [r.__dict__ for r in rows]})
+    print(f"written to {directory}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

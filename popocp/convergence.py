@@ -1,0 +1,132 @@
+"""Grid convergence of J: re-optimised on every grid, and for one fixed control.
+
+For a sequence of grids refined by 2, the observed order is
+``p = log2(|J_M − J_{M/2}| / |J_{2M} − J_M|)`` and the Richardson estimate of
+the grid-converged value is ``J_{2M} + (J_{2M} − J_M) / (2^p − 1)``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from popocp.solve import evaluate, reduced_problem, solve
+from popocp.spec import Problem
+
+DEFAULT_CELLS = (50, 100, 200, 400)
+
+
+@dataclass(frozen=True)
+class ConvergenceRow:
+    """One grid of one scheme."""
+
+    scheme: str
+    cells: int
+    J: float
+    J_eps: float
+    J_reference_control: float
+    switching_times: dict[str, list[float]]
+    iterations: int
+    wall_time_s: float
+    status: str
+    order: float | None = None
+    order_reference_control: float | None = None
+
+
+def observed_order(values: Sequence[float]) -> list[float | None]:
+    """Observed order for every third value of a sequence on grids refined by 2."""
+    orders: list[float | None] = [None] * len(values)
+    for i in range(2, len(values)):
+        coarse, middle = values[i - 1] - values[i - 2], values[i] - values[i - 1]
+        if coarse != 0 and middle != 0 and abs(middle) < abs(coarse):
+            orders[i] = math.log2(abs(coarse) / abs(middle))
+    return orders
+
+
+def richardson(values: Sequence[float], order: float | None) -> float | None:
+    """Richardson extrapolation from the last two values with the given order."""
+    if order is None or len(values) < 2:
+        return None
+    return values[-1] + (values[-1] - values[-2]) / (2.0**order - 1.0)
+
+
+def convergence(
+    problem: Problem,
+    cells: Sequence[int] = DEFAULT_CELLS,
+    schemes: Sequence[str] = ("upwind1", "upwind3", "upwind5"),
+    reference_controls: np.ndarray | None = None,
+    announce: Callable[[str], None] | None = None,
+) -> list[ConvergenceRow]:
+    """Solve on every grid (warm-started from the previous grid) and tabulate J.
+
+    Parameters
+    ----------
+    problem
+        The spec; its multi-start settings are used on the first grid only.
+    cells
+        Increasing cell counts, ideally each twice the previous.
+    schemes
+        Scheme names.
+    reference_controls
+        A fixed control also evaluated on every grid (default: the optimum of
+        the first scheme on the finest grid), isolating discretisation error.
+    """
+    rows: list[ConvergenceRow] = []
+    optima: dict[tuple[str, int], np.ndarray] = {}
+    for scheme in schemes:
+        guess = None
+        for m in cells:
+            if announce:
+                announce(f"{scheme}, {m} cells")
+            variant = problem.with_settings({"discretization.cells": m, "discretization.scheme": scheme})
+            result = solve(variant, guess=guess)
+            guess = result.controls
+            optima[(scheme, m)] = result.controls
+            rows.append(ConvergenceRow(scheme, m, result.J, result.J_eps, float("nan"), result.switching_times,
+                                       result.iterations, result.wall_time_s, result.status))
+    if reference_controls is None:
+        reference_controls = optima[(schemes[-1], cells[-1])]
+    finished = []
+    for scheme in schemes:
+        mine = [r for r in rows if r.scheme == scheme]
+        reference = [
+            evaluate(reduced_problem(problem.with_settings({"discretization.scheme": scheme}), cells=r.cells),
+                     reference_controls).J
+            for r in mine
+        ]
+        orders = observed_order([r.J for r in mine])
+        reference_orders = observed_order(reference)
+        for row, ref, p, q in zip(mine, reference, orders, reference_orders):
+            finished.append(ConvergenceRow(**{**row.__dict__, "J_reference_control": ref, "order": p,
+                                              "order_reference_control": q}))
+    return finished
+
+
+def extrapolated(rows: Sequence[ConvergenceRow], scheme: str, reference: bool = False) -> float | None:
+    """Richardson-extrapolated J of one scheme (re-optimised, or of the reference control)."""
+    mine = [r for r in rows if r.scheme == scheme]
+    values = [r.J_reference_control if reference else r.J for r in mine]
+    order = (mine[-1].order_reference_control if reference else mine[-1].order) if mine else None
+    return richardson(values, order)
+
+
+def format_table(rows: Sequence[ConvergenceRow]) -> str:
+    """Plain-text table (also valid Markdown)."""
+    lines = ["| scheme | cells | J (re-optimised) | order | J (reference control) | order | switching times [h] | iterations | wall [s] |",
+             "|---|---:|---:|---:|---:|---:|---|---:|---:|"]
+    for r in rows:
+        switches = "; ".join(f"{k}: {', '.join(f'{t:.3f}' for t in v)}" for k, v in r.switching_times.items() if v)
+        lines.append(f"| {r.scheme} | {r.cells} | {r.J:.6f} | {_fmt(r.order)} | {r.J_reference_control:.6f} | "
+                     f"{_fmt(r.order_reference_control)} | {switches} | {r.iterations} | {r.wall_time_s:.1f} |")
+    for scheme in dict.fromkeys(r.scheme for r in rows):
+        lines.append("")
+        lines.append(f"{scheme}: Richardson J (re-optimised) = {_fmt(extrapolated(rows, scheme), 6)}, "
+                     f"(reference control) = {_fmt(extrapolated(rows, scheme, reference=True), 6)}")
+    return "\n".join(lines)
+
+
+def _fmt(value: float | None, digits: int = 2) -> str:
+    return "–" if value is None else f"{value:.{digits}f}"

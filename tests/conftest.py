@@ -1,0 +1,46 @@
+"""Shared fixtures: the paper's spec and small synthetic problems built from dicts."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import pytest
+import yaml
+
+import popocp
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER_SPEC = ROOT / "problems" / "milutinovic_lima_2006.yaml"
+
+
+@pytest.fixture(scope="session")
+def paper_data() -> dict:
+    return yaml.safe_load(PAPER_SPEC.read_text())
+
+
+@pytest.fixture
+def paper_dict(paper_data) -> dict:
+    return copy.deepcopy(paper_data)
+
+
+def two_state_problem(**changes) -> popocp.Problem:
+    """A tiny problem: states a (velocity va) and b (velocity vb), a→b at rate u, b→a at rate v."""
+    data = {
+        "name": "two_state",
+        "domain": {"x": [0.0, 4.0]},
+        "horizon": 1.0,
+        "intervals": 10,
+        "epsilon": 1e-4,
+        "states": [
+            {"name": "a", "velocity": changes.pop("va", 0.5), "initial": changes.pop(
+                "initial", "exp(-(x-1.5)**2/(2*0.04))/sqrt(2*pi*0.04)")},
+            {"name": "b", "velocity": changes.pop("vb", 0.0),
+             "weight": changes.pop("weight", "exp(-(x-2)**2/0.1)")},
+        ],
+        "controls": [{"name": "u", "min": 0, "max": 2, "guess": 0.5}, {"name": "v", "min": 0, "max": 1, "guess": 0.5}],
+        "transitions": [{"from": "a", "to": "b", "rate": "u"}, {"from": "b", "to": "a", "rate": "v"}],
+        "discretization": {"cells": changes.pop("cells", 40), "scheme": changes.pop("scheme", "upwind3")},
+    }
+    data.update(changes)
+    return popocp.build_problem(data, "two_state.yaml")

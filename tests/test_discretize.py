@@ -1,0 +1,96 @@
+"""Method of lines against exact references: shifts, matrix exponentials, conservation, quadrature."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from popocp.discretize.grid import Grid
+from popocp.discretize.schemes import SCHEMES
+from popocp.reduced import ReducedProblem
+from popocp.solve import reduced_problem
+
+from .conftest import two_state_problem
+
+SIGMA2 = 0.04
+
+
+def gaussian(x, centre):
+    return np.exp(-((x - centre) ** 2) / (2 * SIGMA2)) / np.sqrt(2 * np.pi * SIGMA2)
+
+
+def transport_error(scheme: str, cells: int, velocity: float) -> float:
+    problem = two_state_problem(va=velocity, scheme=scheme, cells=cells)
+    disc = problem.discretize()
+    reduced = ReducedProblem(disc, problem.intervals, problem.horizon, 0.0, disc.rk4_steps(problem.interval, 0.05))
+    final = reduced.forward(np.zeros((problem.intervals, 2)))[-1][:cells]
+    exact = disc.grid.cell_averages(lambda x: gaussian(x, 1.5 + velocity * problem.horizon))
+    return float(np.sum(np.abs(final - exact)) * disc.grid.dx)
+
+
+@pytest.mark.parametrize("velocity", [0.5, -0.5])
+@pytest.mark.parametrize("scheme", sorted(SCHEMES))
+def test_pure_transport_is_a_shift_converging_at_the_scheme_order(scheme, velocity):
+    errors = [transport_error(scheme, cells, velocity) for cells in (80, 160, 320)]
+    orders = np.log2(np.array(errors[:-1]) / np.array(errors[1:]))
+    expected = SCHEMES[scheme].order
+    assert errors[-1] < errors[0]
+    assert orders[-1] > expected - 0.35, (errors, orders)
+
+
+def test_pure_switching_follows_the_matrix_exponential():
+    problem = two_state_problem(va=0.0, vb=0.0, cells=30)
+    disc = problem.discretize()
+    reduced = ReducedProblem(disc, problem.intervals, problem.horizon, 0.0, 20)
+    rng = np.random.default_rng(1)
+    controls = rng.uniform(0, 1, size=(problem.intervals, 2))
+    final = reduced.forward(controls)[-1].reshape(2, -1)
+    exact = disc.initial_state.reshape(2, -1)
+    for u in controls:
+        exact = scipy.linalg.expm(problem.model.switching_matrix(u) * problem.interval) @ exact
+    np.testing.assert_allclose(final, exact, rtol=1e-10, atol=1e-12)
+
+
+def test_mass_is_conserved_to_round_off_while_none_reaches_the_boundary(paper_dict):
+    import popocp
+
+    # The wide upwind stencils spread exponentially small tails a few cells per
+    # step; on a domain wide enough that they never reach it, nothing may leave.
+    paper_dict["domain"]["x"] = [-10.0, 15.0]
+    paper_dict["discretization"]["cells"] = 500
+    problem = popocp.build_problem(paper_dict, "paper.yaml")
+    reduced = reduced_problem(problem)
+    controls = np.random.default_rng(2).uniform(0, 2, size=(problem.intervals, 3))
+    mass = reduced.discretization.mass(reduced.forward(controls))
+    assert np.max(np.abs(mass - mass[0])) < 1e-12
+
+
+def test_outflow_through_the_boundary_is_counted():
+    problem = two_state_problem(va=2.0, cells=40, epsilon=0.0)  # the blob reaches x = 4 within T = 1? no: 1.5 + 2 = 3.5
+    problem = problem.with_settings({"horizon": 2.0})  # 1.5 + 4 = 5.5: all of state a leaves at u = 0
+    reduced = reduced_problem(problem)
+    mass = reduced.discretization.mass(reduced.forward(np.zeros((problem.intervals, 2))))
+    assert mass[0] == pytest.approx(1.0, abs=1e-6)
+    assert mass[-1] < 1e-3
+
+
+def test_functional_weights_are_exact_for_quadratic_densities():
+    grid = Grid(0.0, 1.0, 16)
+    rho = grid.cell_averages(lambda x: 1 + 2 * x - 3 * x**2)
+
+    def weight(x):
+        return np.where((x > 0.25) & (x < 0.75), np.cos(3 * x), 0.0)
+
+    fine = np.linspace(0.25, 0.75, 200001)
+    exact = np.trapezoid(np.cos(3 * fine) * (1 + 2 * fine - 3 * fine**2), fine)
+    assert grid.functional_weights(weight) @ rho == pytest.approx(exact, rel=1e-8)
+
+
+def test_transport_matrices_conserve_mass_in_the_interior():
+    from popocp.discretize.schemes import transport_matrix
+
+    for scheme in SCHEMES.values():
+        velocity = np.sin(np.linspace(0, 6, 51))
+        matrix = transport_matrix(velocity, 0.1, scheme).toarray()
+        np.testing.assert_allclose(matrix[:, 3:-3].sum(axis=0), 0.0, atol=1e-12)

@@ -1,0 +1,62 @@
+"""Exact derivatives of the discretised J^ε: Taylor test, finite differences, CasADi AD."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from popocp.solve import reduced_problem
+
+from .conftest import two_state_problem
+
+
+def small():
+    problem = two_state_problem(cells=24, intervals=6)
+    return problem, reduced_problem(problem)
+
+
+def test_gradient_passes_the_taylor_test():
+    problem, reduced = small()
+    rng = np.random.default_rng(3)
+    u = rng.uniform(0.1, 0.9, size=(problem.intervals, 2))
+    direction = rng.normal(size=u.shape)
+    base, slope = reduced.objective(u), np.sum(reduced.gradient(u) * direction)
+    remainders = [abs(reduced.objective(u + h * direction) - base - h * slope) for h in (1e-2, 5e-3, 2.5e-3)]
+    orders = np.log2(np.array(remainders[:-1]) / np.array(remainders[1:]))
+    np.testing.assert_allclose(orders, 2.0, atol=0.1)
+
+
+def test_gradient_equals_casadi_automatic_differentiation():
+    problem, reduced = small()
+    disc = reduced.discretization
+    step = disc.casadi_rk4(reduced.interval, reduced.steps)
+    u = ca.MX.sym("u", 2, problem.intervals)
+    final = step.fold(problem.intervals)(ca.DM(disc.initial_state), u)
+    objective = ca.dot(ca.DM(disc.terminal_weights), final) - problem.epsilon * reduced.interval * ca.sumsqr(u)
+    gradient = ca.Function("g", [u], [ca.gradient(objective, u)])
+    controls = np.random.default_rng(4).uniform(0, 1, size=(problem.intervals, 2))
+    expected = np.asarray(gradient(controls.T)).T
+    np.testing.assert_allclose(reduced.gradient(controls), expected, rtol=1e-8, atol=1e-14)
+
+
+def test_hessian_matches_finite_differences_of_the_gradient():
+    problem, reduced = small()
+    controls = np.random.default_rng(5).uniform(0.1, 0.9, size=(problem.intervals, 2))
+    hessian = reduced.hessian(controls)
+    h = 1e-6
+    columns = []
+    for i in range(controls.size):
+        e = np.zeros(controls.size)
+        e[i] = h
+        e = e.reshape(controls.shape)
+        columns.append(((reduced.gradient(controls + e) - reduced.gradient(controls - e)) / (2 * h)).ravel())
+    np.testing.assert_allclose(hessian, np.array(columns).T, atol=1e-8 * np.abs(hessian).max())
+    np.testing.assert_array_equal(hessian, hessian.T)
+
+
+def test_discrete_duality_pairing_is_constant():
+    """⟨p_k, ρ_k⟩ = ⟨P_kᵀ p_{k+1}, ρ_k⟩ = ⟨p_{k+1}, ρ_{k+1}⟩ = J at every k."""
+    problem, reduced = small()
+    controls = np.random.default_rng(6).uniform(0, 1, size=(problem.intervals, 2))
+    pairing = np.sum(reduced.adjoint(controls) * reduced.forward(controls), axis=1)
+    np.testing.assert_allclose(pairing, pairing[-1], rtol=1e-12)

@@ -1,0 +1,104 @@
+"""Direct solves: the two transcriptions agree, results and files are complete, the paper's structure."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import popocp
+from popocp.cli import main
+from popocp.solve import evaluate, reduced_problem
+from popocp.switching import switching_times
+
+from .conftest import PAPER_SPEC, ROOT, two_state_problem
+
+
+def test_switching_times_of_bang_bang_and_intermediate_intervals():
+    assert switching_times(np.array([0, 0, 2, 2, 0]), 0, 2, 0.1) == pytest.approx([0.2, 0.4])
+    # 0 → 1.5 → 2: the intermediate interval holds 3/4 of the full value, so the switch is 1/4 into it
+    assert switching_times(np.array([0, 1.5, 2, 2]), 0, 2, 0.1) == pytest.approx([0.125])
+    assert switching_times(np.array([2, 0.5, 0, 0]), 0, 2, 0.1) == pytest.approx([0.125])
+    assert switching_times(np.full(5, 2.0), 0, 2, 0.1) == []
+
+
+@pytest.fixture(scope="module")
+def small_solutions():
+    problem = two_state_problem(cells=30, intervals=12)
+    return problem, {name: popocp.solve(problem.with_settings({"transcription.method": name}))
+                     for name in ("reduced", "multiple_shooting")}
+
+
+def test_transcriptions_reach_the_same_optimum(small_solutions):
+    _, results = small_solutions
+    reduced, shooting = results["reduced"], results["multiple_shooting"]
+    assert reduced.success and shooting.success
+    assert reduced.J_eps == pytest.approx(shooting.J_eps, rel=1e-7)
+    np.testing.assert_allclose(reduced.controls, shooting.controls, atol=1e-4)
+
+
+def test_ipopt_multipliers_equal_the_discrete_adjoint(small_solutions):
+    problem, results = small_solutions
+    shooting = results["multiple_shooting"]
+    adjoint = reduced_problem(problem).adjoint(shooting.controls)
+    # λ_k of ρ_{k+1} = Φ(ρ_k, u_k), for min −J^ε, is −p_{k+1} = π(t_{k+1})
+    np.testing.assert_allclose(shooting.multipliers, -adjoint[1:], atol=1e-7 * np.abs(adjoint).max())
+    np.testing.assert_allclose(results["reduced"].multipliers, -reduced_problem(problem).adjoint(
+        results["reduced"].controls)[1:])
+
+
+def test_result_values_are_consistent(small_solutions):
+    problem, results = small_solutions
+    result = results["reduced"]
+    again = evaluate(reduced_problem(problem), result.controls)
+    assert result.J == pytest.approx(again.J, rel=1e-14)
+    assert result.J_eps == pytest.approx(result.J - problem.epsilon * problem.interval * np.sum(result.controls**2))
+    assert result.rho.shape == (2, problem.intervals + 1, problem.cells)
+    assert result.fine_cells == 16 * problem.cells
+    assert result.J_fine == pytest.approx(result.J, rel=0.05)
+
+
+def test_cli_solve_writes_every_output_file(tmp_path):
+    out = tmp_path / "run"
+    code = main(["solve", str(PAPER_SPEC), "-o", str(out), "--quiet", "--set", "discretization.cells=40",
+                 "--set", "multistart.shifts=[]", "--set", "solver.ipopt.max_iter=300"])
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("J", "J_eps", "J_fine", "status", "success", "iterations", "wall_time_s", "switching_times",
+                "grid", "method", "spec_sha256", "popocp_version", "mass_out", "min_density"):
+        assert key in summary
+    assert summary["grid"] == {"cells": 40, "scheme": "upwind5", "fine_cells": 640, "rk4_steps_per_interval": 1}
+    lines = (out / "controls.csv").read_text().splitlines()
+    assert lines[0] == "t_start,t_end,u1,u2,u3" and len(lines) == 101
+    density = np.load(out / "density.npz")
+    assert density["rho"].shape == (3, 101, 40) and density["x"].shape == (40,) and density["t"].shape == (101,)
+    assert (out / "controls.png").stat().st_size > 0 and (out / "density.png").stat().st_size > 0
+    # the written controls reproduce the reported J when read back
+    problem = popocp.load(PAPER_SPEC, ["discretization.cells=40"])
+    controls = popocp.io.read_controls_csv(out / "controls.csv", problem.control_names, 3.0, 100)
+    assert evaluate(reduced_problem(problem), controls).J == pytest.approx(summary["J"], rel=1e-12)
+
+
+@pytest.mark.parametrize("spec", sorted((ROOT / "problems").glob("*.yaml")), ids=lambda p: p.stem)
+def test_every_spec_solves_on_a_coarse_grid(spec):
+    problem = popocp.load(spec, ["discretization.cells=30", "multistart.shifts=[]", "multistart.random=0"])
+    result = popocp.solve(problem)
+    assert result.success, result.status
+    assert np.all(np.isfinite(result.controls))
+
+
+@pytest.mark.slow
+def test_paper_problem_default_settings_has_the_reported_structure():
+    problem = popocp.load(PAPER_SPEC)
+    result = popocp.solve(problem)
+    u1, u2, u3 = result.controls.T
+    assert result.success
+    assert np.max(u2) < 1e-3  # u2 ≡ 0, hence ρ2 ≡ 0
+    for name, u in (("u1", u1), ("u3", u3)):  # bang-bang: at most one intermediate interval per switch
+        intermediate = (u > 1e-3) & (u < 2 - 1e-3)
+        assert intermediate.sum() <= len(result.switching_times[name])
+    assert result.J_eps >= 1.3920 * 0.995 and result.J_fine >= 1.3920 * 0.995
+    assert len(result.switching_times["u3"]) == 1 and 1.4 < result.switching_times["u3"][0] < 1.8
+    assert result.switching_times["u3"][0] < result.switching_times["u1"][-1]  # u3 turns on while u1 is still 2
