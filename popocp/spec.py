@@ -205,7 +205,10 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[tuple, int] 
     errors = sorted(validator.iter_errors(data), key=lambda e: (len(e.absolute_path), list(map(str, e.absolute_path))))
     if errors:
         error = errors[0]
-        raise fail(error.absolute_path, _schema_message(error))
+        path = tuple(error.absolute_path)
+        if error.validator == "additionalProperties":  # point at (the line of) the first unknown key
+            path += (sorted(set(error.instance) - set(error.schema.get("properties", {})))[0],)
+        raise fail(path, _schema_message(error))
     merged = _with_defaults(data)
 
     parameters = merged.get("parameters", {})

@@ -1,0 +1,38 @@
+"""The README opens with the two commands; CI runs the second; the first really solves the paper's problem."""
+
+from __future__ import annotations
+
+import shlex
+from pathlib import Path
+
+from popocp.cli import main
+
+from .conftest import ROOT
+
+
+def readme_commands() -> list[str]:
+    text = (ROOT / "README.md").read_text()
+    block = text.split("```bash\n", 1)[1].split("```", 1)[0]
+    return [line for line in block.splitlines() if line.strip()]
+
+
+def test_readme_starts_with_exactly_two_commands_and_ci_runs_the_second():
+    text = (ROOT / "README.md").read_text()
+    assert text.index("```bash") < 20  # right under the title
+    commands = readme_commands()
+    assert len(commands) == 2
+    assert "popocp solve problems/milutinovic_lima_2006.yaml" in commands[0]
+    assert "pytest" in commands[1]
+    assert commands[1] in (ROOT / ".ci" / "run").read_text()
+
+
+def test_the_readme_solve_command_runs(tmp_path, monkeypatch):
+    """Run the first command's popocp part as written (coarser grid to keep the suite fast)."""
+    solve = readme_commands()[0].split("popocp solve", 1)[1]
+    arguments = shlex.split(solve)
+    monkeypatch.chdir(ROOT)
+    arguments[arguments.index("-o") + 1] = str(tmp_path / "paper")
+    code = main(["solve", *arguments, "--quiet", "--no-figures", "--set", "discretization.cells=30",
+                 "--set", "multistart.shifts=[]"])
+    assert code == 0
+    assert (Path(tmp_path) / "paper" / "summary.json").exists()
