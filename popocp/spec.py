@@ -207,7 +207,7 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[tuple, int] 
         error = errors[0]
         path = tuple(error.absolute_path)
         if error.validator == "additionalProperties":  # point at (the line of) the first unknown key
-            path += (sorted(set(error.instance) - set(error.schema.get("properties", {})))[0],)
+            path += (min(set(error.instance) - set(error.schema.get("properties", {}))),)
         raise fail(path, _schema_message(error))
     merged = _with_defaults(data)
 

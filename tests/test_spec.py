@@ -204,7 +204,8 @@ def test_wrong_type(tmp_path, key, value, wanted):
     error = load_error(path)
     assert error.path == key
     assert wanted in error.reason
-    assert error.line == line_of(path, f"{key}:")
+    # the line of the value: a block-style list starts on the line after its key
+    assert error.line == line_of(path, f"{key}:") + isinstance(value, list)
 
 
 @pytest.mark.parametrize("horizon", [0, -1, 0.0])
@@ -341,7 +342,7 @@ def test_constant_rate_is_accepted():
     data = paper()
     data["transitions"][3]["rate"] = 0.25
     problem = build_problem(data, "const.yaml")
-    assert problem.transitions[3].control is None and problem.transitions[3].rate == 0.25
+    assert problem.transitions[3].control is None and problem.transitions[3].constant == 0.25
 
 
 def test_unknown_scheme(tmp_path):
@@ -365,7 +366,7 @@ def test_domain_too_small_for_the_motion(tmp_path):
     error = load_error(path)
     assert error.path == "domain.x"
     assert "crossed within one control interval" in error.reason
-    assert error.line == line_of(path, "x:")
+    assert error.line == line_of(path, "  x:") + 1  # the block list under the key
 
 
 @pytest.mark.parametrize("ends", [[5, 0], [1, 1]])
@@ -706,6 +707,7 @@ LEAVES = st.one_of(
     st.lists(st.integers(), max_size=3),
     st.dictionaries(st.text(max_size=5), st.integers(), max_size=2),
 )
+EDGE_NUMBERS = st.sampled_from([0, -1, 10**400, -(10**400), math.inf, -math.inf, math.nan, 1e-300, 1e300])
 
 
 def _entries(node, out):
@@ -725,9 +727,14 @@ def _entries(node, out):
 def mutated_specs(draw) -> dict:
     data = copy.deepcopy(FUZZ_BASE)
     for _ in range(draw(st.integers(1, 3))):
-        kind = draw(st.sampled_from(["delete", "replace", "insert"]))
+        kind = draw(st.sampled_from(["delete", "replace", "insert", "number"]))
         entries = _entries(data, [])
-        if kind == "delete" and entries:
+        if kind == "number":  # a numeric leaf becomes an extreme value (huge ints used to raise OverflowError)
+            numbers = [(c, k) for c, k in entries if isinstance(c[k], (int, float)) and not isinstance(c[k], bool)]
+            if numbers:
+                container, key = draw(st.sampled_from(numbers))
+                container[key] = draw(EDGE_NUMBERS)
+        elif kind == "delete" and entries:
             container, key = draw(st.sampled_from(entries))
             del container[key]
         elif kind == "replace":

@@ -1,0 +1,164 @@
+"""The command line on bad input: exit code 2 and exactly one ``popocp: error:`` line on stderr.
+
+Every case here fails while loading or validating, before any optimisation starts.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from popocp import SpecWarning, cli
+from popocp.io import write_controls_csv
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "problems" / "milutinovic_lima_2006.yaml"
+PAPER_TEXT = PAPER.read_text()
+PAPER_DATA = yaml.safe_load(PAPER_TEXT)
+
+
+@pytest.fixture(autouse=True)
+def _restore_process_state(monkeypatch, tmp_path):
+    """main() replaces warnings.showwarning and may set MPLBACKEND; undo both. Run in tmp_path."""
+    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    monkeypatch.chdir(tmp_path)
+
+
+def write_spec(directory: Path, mutate=None, name: str = "spec.yaml") -> Path:
+    data = copy.deepcopy(PAPER_DATA)
+    if mutate is not None:
+        mutate(data)
+    path = directory / name
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def run(capsys, argv) -> tuple[int, str, str]:
+    code = cli.main([str(a) for a in argv])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def assert_one_error_line(err: str, *needles: str) -> str:
+    assert "Traceback" not in err
+    lines = err.splitlines()
+    assert len(lines) == 1 and err.endswith("\n"), err
+    line = lines[0]
+    assert line.startswith("popocp: error: ") and len(line) > len("popocp: error: ")
+    for needle in needles:
+        assert needle in line
+    return line
+
+
+def test_malformed_yaml(tmp_path, capsys):
+    bad = tmp_path / "broken.yaml"
+    bad.write_text(PAPER_TEXT.replace("x: [0, 5]", "x: [0, 5"))
+    code, out, err = run(capsys, ["solve", bad])
+    assert code == 2 and out == ""
+    assert_one_error_line(err, str(bad), "invalid YAML")
+
+
+def test_unknown_key(tmp_path, capsys):
+    spec = write_spec(tmp_path, lambda d: d["states"][0].update(colour="red"))
+    code, out, err = run(capsys, ["solve", spec])
+    assert code == 2 and out == ""
+    assert_one_error_line(err, f"{spec}:", "states[0].colour", "unknown key 'colour'")
+
+
+@pytest.mark.parametrize("command", ["solve", "convergence"])
+def test_bad_expression(tmp_path, capsys, command):
+    spec = write_spec(tmp_path, lambda d: d["states"][2].update(initial="exp(x"))
+    code, out, err = run(capsys, [command, spec])
+    assert code == 2 and out == ""
+    assert_one_error_line(err, str(spec), "states[2].initial", "bad expression")
+
+
+def test_set_without_equals(capsys):
+    code, out, err = run(capsys, ["solve", PAPER, "--set", "discretization.cells"])
+    assert code == 2 and out == ""
+    assert_one_error_line(err, "--set", "discretization.cells", "no '='")
+
+
+def test_set_unknown_key(capsys):
+    code, out, err = run(capsys, ["convergence", PAPER, "--set", "nonsense.key=1"])
+    assert code == 2 and out == ""
+    assert_one_error_line(err, str(PAPER), "nonsense", "unknown key")
+
+
+def test_set_invalid_value(capsys):
+    code, out, err = run(capsys, ["solve", PAPER, "--set", "discretization.cells=0"])
+    assert code == 2 and out == ""
+    assert_one_error_line(err, str(PAPER), "discretization.cells")
+
+
+def test_missing_file(tmp_path, capsys):
+    missing = tmp_path / "nope.yaml"
+    code, out, err = run(capsys, ["solve", missing])
+    assert code == 2 and out == ""
+    assert_one_error_line(err, str(missing), "cannot read spec")
+
+
+def test_binary_file(tmp_path, capsys):
+    binary = tmp_path / "figure.png"
+    binary.write_bytes(b"\x89PNG\r\n\x1a\n\xff\x00")
+    code, out, err = run(capsys, ["convergence", binary])
+    assert code == 2 and out == ""
+    assert_one_error_line(err, str(binary), "UTF-8")
+
+
+def test_guess_csv_with_wrong_header(tmp_path, capsys):
+    guess = tmp_path / "guess.csv"
+    write_controls_csv(guess, ("u1", "u2", "u3"), 3.0, np.full((100, 3), 0.5))
+    guess.write_text(guess.read_text().replace("u3", "w3", 1))
+    code, out, err = run(capsys, ["solve", PAPER, "--guess", guess])
+    assert code == 2 and out == ""
+    assert_one_error_line(err, f"{guess}:1:", "header must be")
+
+
+def test_guess_csv_with_wrong_row_count(tmp_path, capsys):
+    guess = tmp_path / "short.csv"
+    write_controls_csv(guess, ("u1", "u2", "u3"), 3.0, np.full((10, 3), 0.5))
+    code, out, err = run(capsys, ["solve", PAPER, "--guess", guess])
+    assert code == 2 and out == ""
+    assert_one_error_line(err, str(guess), "10 rows", "100 intervals")
+
+
+def test_convergence_bad_cells(capsys):
+    code, out, err = run(capsys, ["convergence", PAPER, "--cells", "100", "50"])
+    assert code == 2 and out == ""
+    assert_one_error_line(err, "--cells must be positive and increasing")
+
+
+def test_mass_warning_is_one_line_before_the_error(tmp_path, capsys):
+    def double_mass(d):
+        d["states"][2]["initial"] = f"2 * ({d['states'][2]['initial']})"
+    spec = write_spec(tmp_path, double_mass)
+    guess = tmp_path / "guess.csv"
+    guess.write_text("t_start,t_end,nope\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", SpecWarning)
+        code, out, err = run(capsys, ["solve", spec, "--guess", guess])
+    assert code == 2 and out == "" and "Traceback" not in err
+    warning, error = err.splitlines()
+    assert warning.startswith("popocp: warning: ") and "integrate to 2" in warning and str(spec) in warning
+    assert error.startswith("popocp: error: ") and str(guess) in error
+
+
+def test_subprocess_exit_code_and_single_stderr_line(tmp_path):
+    bad = tmp_path / "broken.yaml"
+    bad.write_text("name: x\nstates: [\n")
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
+    proc = subprocess.run([sys.executable, "-m", "popocp.cli", "solve", str(bad)], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=120, check=False)
+    assert proc.returncode == 2
+    assert proc.stdout == ""
+    assert_one_error_line(proc.stderr, f"{bad}:", "invalid YAML")
