@@ -1,4 +1,4 @@
-"""Command line: ``popocp solve | convergence``.
+"""Command line: ``popocp solve | compare | convergence``.
 
 Exit codes: 0 solved, 1 the solver did not converge (files are still
 written and ``status`` says why), 2 bad input (one line on stderr).
@@ -31,10 +31,15 @@ def _parser() -> argparse.ArgumentParser:
     solve = commands.add_parser("solve", help="solve a problem and write summary.json, controls.csv, density.npz, figures")
     common(solve)
     solve.add_argument("-o", "--output", type=Path, help="output directory (default: runs/<problem name>)")
-    solve.add_argument("--method", choices=["direct"], default="direct", help="solution method")
+    solve.add_argument("--method", choices=["direct", "indirect"], default="direct",
+                       help="direct: Ipopt on the spec's transcription; indirect: the paper's adjoint method (NCG)")
     solve.add_argument("--guess", type=Path, metavar="CONTROLS.csv", help="initial guess (replaces the spec's)")
     solve.add_argument("--quiet", action="store_true", help="do not show Ipopt's iterations")
     solve.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+
+    comp = commands.add_parser("compare", help="direct and indirect method side by side on the same grid")
+    common(comp)
+    comp.add_argument("-o", "--output", type=Path, help="output directory (default: runs/<problem name>-compare)")
 
     conv = commands.add_parser("convergence", help="J and switching times against cells for each scheme")
     common(conv)
@@ -50,7 +55,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     warnings.showwarning = _one_line_warning
     args = _parser().parse_args(argv)
     try:
-        return {"solve": _solve, "convergence": _convergence}[args.command](args)
+        return {"solve": _solve, "compare": _compare, "convergence": _convergence}[args.command](args)
     except SpecError as error:
         print(f"popocp: error: {error}", file=sys.stderr)
         return 2
@@ -98,6 +103,23 @@ def _summary_text(result, directory: Path) -> str:
         lines.append(f"switches     {name}: {', '.join(f'{t:.3f} h' for t in times) or 'none'}")
     lines.append(f"written to   {directory}")
     return "\n".join(lines)
+
+
+def _compare(args) -> int:
+    from popocp.compare import compare
+    from popocp.io import write_json
+    from popocp.plots import save_figure
+
+    problem = _load(args)
+    comparison = compare(problem, announce=lambda message: print(f"popocp: {message}", flush=True))
+    directory = args.output or Path("runs") / f"{problem.name}-compare"
+    comparison.direct.save(directory / "direct")
+    comparison.indirect.save(directory / "indirect")
+    save_figure(comparison.plot(), directory / "compare.png")
+    write_json(directory / "compare.json", comparison.summary())
+    print(comparison.table())
+    print(f"written to {directory}")
+    return 0 if comparison.direct.success and comparison.indirect.success else 1
 
 
 def _convergence(args) -> int:

@@ -72,17 +72,21 @@ def overview(result: Result) -> Figure:
     return figure
 
 
-def save_figures(result: Result, directory: Path) -> None:
-    """Write ``controls.png`` and ``density.png`` (atomically) into ``directory``."""
+def save_figure(figure: Figure, path: Path) -> None:
+    """Write a figure as PNG atomically and close it."""
     import io
 
     import matplotlib.pyplot as plt
 
     from popocp.io import write_atomic
 
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=120)
+    plt.close(figure)
+    write_atomic(Path(path), buffer.getvalue())
+
+
+def save_figures(result: Result, directory: Path) -> None:
+    """Write ``controls.png`` and ``density.png`` into ``directory``."""
     for name, make in (("controls.png", plot_controls), ("density.png", plot_density)):
-        figure = make(result)
-        buffer = io.BytesIO()
-        figure.savefig(buffer, format="png", dpi=120)
-        plt.close(figure)
-        write_atomic(Path(directory) / name, buffer.getvalue())
+        save_figure(make(result), Path(directory) / name)

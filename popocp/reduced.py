@@ -135,12 +135,18 @@ class ReducedProblem:
                 out[k, c] = costates[k + 1] @ tangent
         return out
 
-    def gradient(self, controls: np.ndarray) -> np.ndarray:
-        """``∂J^ε/∂u``, shape ``(K, C)``, by the discrete adjoint."""
+    def value_and_gradient(self, controls: np.ndarray) -> tuple[float, float, np.ndarray]:
+        """``(J, J^ε, ∂J^ε/∂u)`` with the gradient ``(K, C)`` by the discrete adjoint."""
         controls = self._check(controls)
         states = self.forward(controls)
         costates = self.adjoint(controls)
-        return self.switching_integrals(controls, states, costates) - 2 * self.epsilon * self.interval * controls
+        gradient = self.switching_integrals(controls, states, costates) - 2 * self.epsilon * self.interval * controls
+        J = self.terminal_value(states)
+        return J, J - self.penalty(controls), gradient
+
+    def gradient(self, controls: np.ndarray) -> np.ndarray:
+        """``∂J^ε/∂u``, shape ``(K, C)``, by the discrete adjoint."""
+        return self.value_and_gradient(controls)[2]
 
     def hessian(self, controls: np.ndarray) -> np.ndarray:
         """Exact ``∂²J^ε/∂u²``, shape ``(K*C, K*C)`` with index ``k*C + c``."""

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from popocp import __version__
-from popocp.io import write_controls_csv, write_json, write_npz
+from popocp.io import write_atomic, write_controls_csv, write_json, write_npz
 from popocp.spec import Problem
 from popocp.switching import switching_times
 
@@ -43,7 +43,7 @@ class Result:
         J of the same controls re-simulated on ``fine_cells`` cells.
     multipliers
         ``(K, N*M)`` multipliers of the dynamics constraints (see
-        :class:`popocp.direct.DirectSolution` for the convention).
+        popocp.solution.Solution for the convention).
     cost_history
         ``(iterations + 1, 2)`` columns J and J^ε per iteration (indirect method), or None.
     """
@@ -119,6 +119,8 @@ class Result:
                   "multipliers": self.multipliers}
         if self.cost_history is not None:
             arrays["cost_history"] = self.cost_history
+            rows = ["iteration,J,J_eps", *(f"{k},{J:.17g},{Je:.17g}" for k, (J, Je) in enumerate(self.cost_history))]
+            write_atomic(directory / "cost_history.csv", "\n".join(rows) + "\n")
         write_npz(directory / "density.npz", **arrays)
         if figures:
             from popocp import plots

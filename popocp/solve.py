@@ -9,9 +9,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from popocp.direct import TRANSCRIPTIONS
+from popocp.indirect import NCGOptions, projected_ncg
 from popocp.reduced import ReducedProblem
 from popocp.result import Result, Start
+from popocp.solution import Solution
 from popocp.spec import Problem
+
+METHODS = ("direct", "indirect")
+"""``direct``: Ipopt on the spec's transcription; ``indirect``: the paper's adjoint method (projected NCG)."""
 
 
 @dataclass(frozen=True)
@@ -62,10 +67,20 @@ def starting_guesses(problem: Problem) -> list[tuple[str, np.ndarray]]:
     return guesses
 
 
-def shifted(controls: np.ndarray, shift: int) -> np.ndarray:
-    """The schedule moved by ``shift`` intervals, repeating the edge values."""
+#: Shifted starts are pulled this fraction of the way to the middle of the box.
+SHIFT_BLEND = 0.1
+
+
+def shifted(controls: np.ndarray, shift: int, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """The schedule moved by ``shift`` intervals (edge values repeated), pulled 10% towards the box middle.
+
+    A bang-bang schedule sits at a vertex of the box, where the first-order
+    conditions of the discretised problem can hold exactly (the switching
+    functions have the right sign on every interval), so a projected-gradient
+    method would not move from it; the pull keeps every start interior.
+    """
     index = np.clip(np.arange(controls.shape[0]) - shift, 0, controls.shape[0] - 1)
-    return controls[index]
+    return (1 - SHIFT_BLEND) * controls[index] + SHIFT_BLEND * 0.5 * (lower + upper)
 
 
 def solve(
@@ -76,18 +91,20 @@ def solve(
     verbose: bool = False,
     announce: Callable[[str], None] | None = None,
 ) -> Result:
-    """Solve a problem.
+    """Solve a problem by the direct or the indirect method, from one or several starts.
 
     Parameters
     ----------
     problem
         From :func:`popocp.load`.
     method
-        ``"direct"``: the spec's transcription (``transcription.method``) and Ipopt.
+        ``"direct"``: the spec's transcription (``transcription.method``) and
+        Ipopt. ``"indirect"``: the paper's method, forward and adjoint sweeps
+        with projected nonlinear conjugate gradient (:mod:`popocp.indirect`).
     guess
-        ``(K, C)`` initial controls; replaces the spec's guess.
+        ``(K, C)`` initial controls; replaces the spec's guess and its random starts.
     verbose
-        Let Ipopt print its iterations.
+        Print the solver's iterations (Ipopt's log, or one line per NCG iteration).
     announce
         Called with a one-line message before each start (the CLI prints them).
 
@@ -96,11 +113,11 @@ def solve(
     Result
         The best of all starts by J^ε; ``result.starts`` lists every start.
     """
-    if method != "direct":
-        raise ValueError(f"unknown method {method!r} (available: 'direct')")
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r} (available: {', '.join(METHODS)})")
     clock = time.perf_counter()
     reduced = reduced_problem(problem)
-    transcription = TRANSCRIPTIONS[problem.transcription]()
+    run_solver, name = _solver(problem, method, verbose)
     guesses = [("given guess", np.asarray(guess, dtype=float))] if guess is not None else starting_guesses(problem)
     starts: list[Start] = []
     best = None
@@ -108,8 +125,8 @@ def solve(
     def run(label: str, start: np.ndarray) -> None:
         nonlocal best
         if announce:
-            announce(f"start '{label}' ({transcription.name}, {problem.cells} cells, {problem.scheme})")
-        solution = transcription.solve(reduced, start, problem.ipopt_options, verbose)
+            announce(f"start '{label}' ({method}/{name}, {problem.cells} cells, {problem.scheme})")
+        solution = run_solver(reduced, start)
         evaluation = evaluate(reduced, solution.controls)
         starts.append(Start(label, evaluation.J_eps, solution.status, solution.iterations))
         if best is None or evaluation.J_eps > best[2].J_eps + 1e-12:
@@ -118,8 +135,9 @@ def solve(
     for label, start in guesses:
         run(label, start)
     first_best = best[1].controls
+    model = problem.model
     for shift in problem.multistart_shifts:
-        run(f"best shifted by {shift:+d} intervals", shifted(first_best, shift))
+        run(f"best shifted by {shift:+d} intervals", shifted(first_best, shift, model.control_lower, model.control_upper))
     label, solution, evaluation = best
     J_fine, fine_cells = fine_value(problem, solution.controls)
     disc = reduced.discretization
@@ -127,10 +145,10 @@ def solve(
     return Result(
         problem=problem,
         method=method,
-        transcription=transcription.name,
+        transcription=name,
         success=solution.success,
         status=solution.status,
-        message=f"Ipopt: {solution.status} after {solution.iterations} iterations (start '{label}')",
+        message=f"{name}: {solution.status} after {solution.iterations} iterations (start '{label}')",
         controls=solution.controls,
         x=disc.grid.centers,
         t=np.linspace(0.0, problem.horizon, problem.intervals + 1),
@@ -148,4 +166,22 @@ def solve(
         multipliers_source=solution.multipliers_source,
         starts=tuple(starts),
         winner=label,
+        cost_history=solution.cost_history,
     )
+
+
+def _solver(problem: Problem, method: str, verbose: bool) -> tuple[Callable[[ReducedProblem, np.ndarray], Solution], str]:
+    """The solver of one start for ``method``, and its name for reports."""
+    if method == "direct":
+        transcription = TRANSCRIPTIONS[problem.transcription]()
+        return (lambda reduced, start: transcription.solve(reduced, start, problem.ipopt_options, verbose),
+                transcription.name)
+    options = NCGOptions(**problem.ncg_options)
+    progress = _print_ncg_iteration if verbose else None
+    return (lambda reduced, start: projected_ncg(reduced, start, options, progress)), "projected NCG"
+
+
+def _print_ncg_iteration(iteration: int, J: float, J_eps: float, projected_gradient: float) -> None:
+    if iteration == 1:
+        print(f"{'iter':>5} {'J':>14} {'J_eps':>14} {'|proj grad|':>12}")
+    print(f"{iteration:5d} {J:14.10f} {J_eps:14.10f} {projected_gradient:12.3e}", flush=True)

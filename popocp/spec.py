@@ -41,7 +41,7 @@ DEFAULTS: dict[str, Any] = {
     "discretization": {"cells": 100, "scheme": "upwind5", "fine_factor": 16},
     "transcription": {"method": "reduced", "steps_per_interval": "auto"},
     "multistart": {"random": 0, "shifts": [], "seed": 0},
-    "solver": {"ipopt": {}},
+    "solver": {"ipopt": {}, "ncg": {}},
 }
 
 
@@ -89,6 +89,7 @@ class Problem:
     transcription: str
     steps_per_interval: int | None
     ipopt_options: Mapping[str, Any]
+    ncg_options: Mapping[str, Any]
     multistart_random: int
     multistart_shifts: tuple[int, ...]
     seed: int
@@ -311,6 +312,7 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[tuple, int] 
         transcription=transcription["method"],
         steps_per_interval=None if steps == "auto" else int(steps),
         ipopt_options=dict(merged["solver"]["ipopt"]),
+        ncg_options=dict(merged["solver"]["ncg"]),
         multistart_random=int(merged["multistart"]["random"]),
         multistart_shifts=tuple(int(s) for s in merged["multistart"]["shifts"]),
         seed=int(merged["multistart"]["seed"]),

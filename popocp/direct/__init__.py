@@ -23,7 +23,7 @@ same RK4 stepper, so at the same control they give the same J^ε to round-off.
 
 from __future__ import annotations
 
-from popocp.direct.base import DirectSolution, Transcription
+from popocp.direct.base import Transcription
 from popocp.direct.multiple_shooting import MultipleShooting
 from popocp.direct.reduced_space import ReducedSpace
 
@@ -32,4 +32,4 @@ TRANSCRIPTIONS: dict[str, type[Transcription]] = {
     MultipleShooting.name: MultipleShooting,
 }
 
-__all__ = ["TRANSCRIPTIONS", "DirectSolution", "MultipleShooting", "ReducedSpace", "Transcription"]
+__all__ = ["TRANSCRIPTIONS", "MultipleShooting", "ReducedSpace", "Transcription"]

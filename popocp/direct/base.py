@@ -3,44 +3,17 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
 from typing import Any, Protocol
 
 import casadi as ca
 import numpy as np
 
 from popocp.reduced import ReducedProblem
+from popocp.solution import Solution
 
 #: Ipopt defaults. The tight tolerance lets the ε term of eq. (15) decide the
 #: controls on intervals where J does not depend on them.
 IPOPT_DEFAULTS: dict[str, Any] = {"tol": 1e-10, "max_iter": 500, "mu_strategy": "adaptive"}
-
-
-@dataclass(frozen=True)
-class DirectSolution:
-    """Outcome of one Ipopt run.
-
-    Attributes
-    ----------
-    controls
-        ``(K, C)`` optimal controls.
-    multipliers
-        ``(K, N*M)``: multiplier of the dynamics constraint of interval k,
-        ``ρ_{k+1} = Φ(ρ_k, u_k)``, with CasADi's sign convention (Lagrangian
-        ``f + λᵀ g`` for ``g = Φ(ρ_k, u_k) − ρ_{k+1}``, ``f = −J^ε``). With it
-        ``λ_k`` equals the paper's adjoint ``π(t_{k+1})`` of eq. (6) in its
-        discrete form (cell values times dx).
-    multipliers_source
-        ``"ipopt"`` or ``"discrete adjoint"`` (constraints eliminated).
-    """
-
-    controls: np.ndarray
-    status: str
-    success: bool
-    iterations: int
-    multipliers: np.ndarray
-    multipliers_source: str
-    stats: Mapping[str, Any]
 
 
 class Transcription(Protocol):
@@ -49,7 +22,7 @@ class Transcription(Protocol):
     name: str
 
     def solve(self, problem: ReducedProblem, guess: np.ndarray, ipopt_options: Mapping[str, Any],
-              verbose: bool) -> DirectSolution:
+              verbose: bool) -> Solution:
         """Solve from ``guess`` ``(K, C)``."""
         ...
 

@@ -8,7 +8,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from popocp.direct.base import DirectSolution, ipopt_options, summarise
+from popocp.direct.base import ipopt_options, summarise
+from popocp.solution import Solution
 from popocp.reduced import ReducedProblem
 
 #: MUMPS fill-reducing ordering: METIS (5) was the fastest measured on this KKT structure.
@@ -21,7 +22,7 @@ class MultipleShooting:
     name = "multiple_shooting"
 
     def solve(self, problem: ReducedProblem, guess: np.ndarray, ipopt_user: Mapping[str, Any],
-              verbose: bool) -> DirectSolution:
+              verbose: bool) -> Solution:
         disc = problem.discretization
         intervals, n_controls = guess.shape
         size = disc.size
@@ -43,4 +44,4 @@ class MultipleShooting:
         result_controls = np.clip(optimum[:, :n_controls], disc.model.control_lower, disc.model.control_upper)
         multipliers = np.asarray(solution["lam_g"]).reshape(intervals, size)
         status, success, iterations, stats = summarise(solver)
-        return DirectSolution(result_controls, status, success, iterations, multipliers, "ipopt", stats)
+        return Solution(result_controls, status, success, iterations, multipliers, "ipopt", stats)

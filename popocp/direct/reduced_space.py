@@ -8,7 +8,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from popocp.direct.base import DirectSolution, ipopt_options, summarise
+from popocp.direct.base import ipopt_options, summarise
+from popocp.solution import Solution
 from popocp.reduced import ReducedProblem
 
 
@@ -49,7 +50,7 @@ class ReducedSpace:
     name = "reduced"
 
     def solve(self, problem: ReducedProblem, guess: np.ndarray, ipopt_user: Mapping[str, Any],
-              verbose: bool) -> DirectSolution:
+              verbose: bool) -> Solution:
         shape = guess.shape
         n = guess.size
         dense = ca.Sparsity.dense
@@ -85,4 +86,4 @@ class ReducedSpace:
         status, success, iterations, stats = summarise(solver)
         multipliers = -problem.adjoint(controls)[1:]
         del keep
-        return DirectSolution(controls, status, success, iterations, multipliers, "discrete adjoint", stats)
+        return Solution(controls, status, success, iterations, multipliers, "discrete adjoint", stats)
