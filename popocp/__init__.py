@@ -10,13 +10,17 @@ functional of eq. (3), regularised as eq. (15), is maximised.
 >>> problem = popocp.load("problems/milutinovic_lima_2006.yaml")   # doctest: +SKIP
 >>> result = popocp.solve(problem)                                  # doctest: +SKIP
 >>> result.J_fine, result.switching_times                           # doctest: +SKIP
+>>> popocp.check(result).ok                                          # doctest: +SKIP
 """
 
 __version__ = "0.1.0"
 
-from popocp.errors import SpecError  # noqa: E402
-from popocp.spec import Problem, SpecWarning, build_problem, load  # noqa: E402
-from popocp.solve import solve  # noqa: E402
-from popocp.result import Result  # noqa: E402
+from popocp.compare import Comparison, compare
+from popocp.errors import SpecError
+from popocp.pmp import CheckOptions, CheckReport, check
+from popocp.result import Result
+from popocp.solve import solve
+from popocp.spec import Problem, SpecWarning, build_problem, load
 
-__all__ = ["Problem", "Result", "SpecError", "SpecWarning", "__version__", "build_problem", "load", "solve"]
+__all__ = ["CheckOptions", "CheckReport", "Comparison", "Problem", "Result", "SpecError", "SpecWarning",
+           "__version__", "build_problem", "check", "compare", "load", "solve"]

@@ -1,4 +1,4 @@
-"""Command line: ``popocp solve | compare | convergence``.
+"""Command line: ``popocp solve | compare | check | convergence``.
 
 Exit codes: 0 solved, 1 the solver did not converge (files are still
 written and ``status`` says why), 2 bad input (one line on stderr).
@@ -7,7 +7,6 @@ written and ``status`` says why), 2 bad input (one line on stderr).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import warnings
@@ -41,6 +40,15 @@ def _parser() -> argparse.ArgumentParser:
     common(comp)
     comp.add_argument("-o", "--output", type=Path, help="output directory (default: runs/<problem name>-compare)")
 
+    chk = commands.add_parser("check", help="minimum-principle check of a result directory or of SPEC --controls FILE")
+    chk.add_argument("source", type=Path, help="a result directory (from popocp solve) or a spec (with --controls)")
+    chk.add_argument("--controls", type=Path, metavar="FILE.csv", help="controls to check against SPEC")
+    chk.add_argument("--cells", type=int, help="check on this many cells (default: the solve's grid)")
+    chk.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a spec value (with a spec)")
+    chk.add_argument("-o", "--output", type=Path, help="output directory (default: the result directory, "
+                                                        "or runs/<problem name>-check)")
+
     conv = commands.add_parser("convergence", help="J and switching times against cells for each scheme")
     common(conv)
     conv.add_argument("--cells", type=int, nargs="+", help="cell counts (default: 50 100 200 400)")
@@ -55,7 +63,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     warnings.showwarning = _one_line_warning
     args = _parser().parse_args(argv)
     try:
-        return {"solve": _solve, "compare": _compare, "convergence": _convergence}[args.command](args)
+        return {"solve": _solve, "compare": _compare, "check": _check, "convergence": _convergence}[args.command](args)
     except SpecError as error:
         print(f"popocp: error: {error}", file=sys.stderr)
         return 2
@@ -89,8 +97,8 @@ def _solve(args) -> int:
 def _summary_text(result, directory: Path) -> str:
     lines = [
         "",
-        f"problem      {result.problem.name}  ({result.method}/{result.transcription}, "
-        f"{result.x.size} cells, {result.problem.scheme}, {result.problem.intervals} intervals)",
+        (f"problem      {result.problem.name}  ({result.method}/{result.transcription}, "
+         f"{result.x.size} cells, {result.problem.scheme}, {result.problem.intervals} intervals)"),
         f"status       {result.status}  ({'success' if result.success else 'NOT CONVERGED'})",
         f"J            {result.J:.6f}",
         f"J_eps        {result.J_eps:.6f}",
@@ -120,6 +128,36 @@ def _compare(args) -> int:
     print(comparison.table())
     print(f"written to {directory}")
     return 0 if comparison.direct.success and comparison.indirect.success else 1
+
+
+def _check(args) -> int:
+    from popocp.io import read_controls_csv, write_json
+    from popocp.plots import save_figure
+    from popocp.pmp import CheckOptions, check, load_result_dir
+    from popocp.spec import load
+
+    if args.cells is not None and args.cells < 1:
+        raise SpecError(f"--cells must be positive (got {args.cells})", source="command line")
+    if args.source.is_dir():
+        if args.controls is not None:
+            raise SpecError("--controls is for a spec, not a result directory", source=str(args.source))
+        problem, controls, multipliers, source = load_result_dir(args.source)
+        problem = problem.with_settings(args.settings) if args.settings else problem
+        default_output = args.source
+    else:
+        if args.controls is None:
+            raise SpecError("give a result directory, or a spec with --controls FILE.csv", source=str(args.source))
+        problem = load(args.source, args.settings)
+        controls = read_controls_csv(args.controls, problem.control_names, problem.horizon, problem.intervals)
+        multipliers, source = None, ""
+        default_output = Path("runs") / f"{problem.name}-check"
+    report = check(problem, controls, multipliers, source, CheckOptions(cells=args.cells))
+    directory = args.output or default_output
+    write_json(directory / "check.json", report.summary())
+    save_figure(report.plot(), directory / "check.png")
+    print(report.text())
+    print(f"written to {directory}")
+    return 0 if report.ok else 1
 
 
 def _convergence(args) -> int:

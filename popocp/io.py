@@ -78,7 +78,7 @@ def _record_lines(node: yaml.Node, path: Path_, lines: dict[Path_, int], source:
             _record_lines(item, (*path, index), lines, source)
 
 
-def apply_overrides(data: dict, overrides: Mapping[str, Any] | Iterable[str], source: str) -> dict:
+def apply_overrides(data: dict, overrides: Mapping[str, Any] | Iterable[str]) -> dict:
     """Return a copy of ``data`` with ``key.path=value`` settings applied.
 
     ``overrides`` is either a mapping ``{"discretization.cells": 200}`` or
@@ -86,7 +86,7 @@ def apply_overrides(data: dict, overrides: Mapping[str, Any] | Iterable[str], so
     List items are addressed as ``controls[0].max``.
     """
     data = copy.deepcopy(data)  # YAML data may hold dates etc. that JSON cannot
-    items = overrides.items() if isinstance(overrides, Mapping) else (_split_override(o, source) for o in overrides)
+    items = overrides.items() if isinstance(overrides, Mapping) else (_split_override(o) for o in overrides)
     for key, value in items:
         tokens = [int(index) if index else name for name, index in _OVERRIDE_TOKEN.findall(key)]
         if not tokens or format_path(tokens) != key.replace(" ", ""):
@@ -108,7 +108,7 @@ def apply_overrides(data: dict, overrides: Mapping[str, Any] | Iterable[str], so
     return data
 
 
-def _split_override(text: str, source: str) -> tuple[str, Any]:
+def _split_override(text: str) -> tuple[str, Any]:
     key, sep, value = text.partition("=")
     if not sep:
         raise SpecError(f"setting {text!r} has no '=' (expected key.path=value)", source="--set")

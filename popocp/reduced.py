@@ -80,30 +80,42 @@ class ReducedProblem:
         return tuple(b.T.tocsr() for b in self._control_operators)
 
     # ------------------------------------------------------------------ sweeps
-    def forward(self, controls: np.ndarray) -> np.ndarray:
-        """States ``ρ_0 … ρ_K`` at the interval boundaries, shape ``(K + 1, N*M)``."""
+    def forward(self, controls: np.ndarray, substeps: bool = False) -> np.ndarray:
+        """States at the interval boundaries ``(K + 1, N*M)``, or at every RK4 step ``(K*n + 1, N*M)``."""
         controls = self._check(controls)
         rho = self.discretization.initial_state
-        out = np.empty((self.intervals + 1, rho.size))
+        out = np.empty((self.intervals * (self.steps if substeps else 1) + 1, rho.size))
         out[0] = rho
-        for k, u in enumerate(controls):
+        row = 1
+        for u in controls:
             a = self.discretization.operator(u)
             for _ in range(self.steps):
                 rho = _rk4(a, rho, self.h)
-            out[k + 1] = rho
+                if substeps:
+                    out[row] = rho
+                    row += 1
+            if not substeps:
+                out[row] = rho
+                row += 1
         return out
 
-    def adjoint(self, controls: np.ndarray) -> np.ndarray:
-        """Discrete adjoint ``p_0 … p_K`` (``p = −π``), shape ``(K + 1, N*M)``."""
+    def adjoint(self, controls: np.ndarray, substeps: bool = False) -> np.ndarray:
+        """Discrete adjoint ``p`` (``p = −π``) at the interval boundaries, or at every RK4 step."""
         controls = self._check(controls)
         p = self.discretization.terminal_weights
-        out = np.empty((self.intervals + 1, p.size))
+        out = np.empty((self.intervals * (self.steps if substeps else 1) + 1, p.size))
         out[-1] = p
+        row = out.shape[0] - 2
         for k in range(self.intervals - 1, -1, -1):
             at = self.discretization.operator(controls[k]).T.tocsr()
             for _ in range(self.steps):
                 p = _rk4(at, p, self.h)
-            out[k] = p
+                if substeps:
+                    out[row] = p
+                    row -= 1
+            if not substeps:
+                out[row] = p
+                row -= 1
         return out
 
     def terminal_value(self, states: np.ndarray) -> float:

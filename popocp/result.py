@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 
 from popocp import __version__
 from popocp.io import write_atomic, write_controls_csv, write_json, write_npz
@@ -111,9 +112,12 @@ class Result:
         }
 
     def save(self, directory: str | Path, figures: bool = True) -> Path:
-        """Write ``summary.json``, ``controls.csv``, ``density.npz`` (and PNG figures) atomically."""
+        """Write ``summary.json``, ``controls.csv``, ``density.npz``, ``spec.yaml`` (and PNG figures) atomically."""
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
+        spec = {k: v for k, v in self.problem.data.items() if k != "initial_guess"}
+        write_atomic(directory / "spec.yaml", f"# effective spec of this result (from {Path(self.problem.source).name})\n"
+                     + yaml.safe_dump(spec, sort_keys=False, allow_unicode=True))
         write_controls_csv(directory / "controls.csv", self.problem.control_names, self.problem.horizon, self.controls)
         arrays = {"x": self.x, "t": self.t, "rho": self.rho, "states": np.array(self.problem.state_names),
                   "multipliers": self.multipliers}

@@ -144,7 +144,7 @@ class Problem:
 
     def with_settings(self, settings: Mapping[str, Any] | Iterable[str]) -> Problem:
         """A copy with ``key.path`` settings applied and validated, e.g. ``{"discretization.cells": 200}``."""
-        return build_problem(apply_overrides(dict(self.data), settings, self.source), self.source)
+        return build_problem(apply_overrides(dict(self.data), settings), self.source)
 
 
 def _of_x(expression: Expression):
@@ -176,7 +176,7 @@ def load(path: str | Path, settings: Mapping[str, Any] | Iterable[str] = ()) -> 
     except (OSError, ValueError) as error:  # ValueError: not UTF-8, or a NUL in the path
         raise SpecError(f"cannot read spec: {read_error(error)}", source=source) from None
     data, lines = read_yaml(text, source)
-    data = apply_overrides(data, settings, source) if settings else data
+    data = apply_overrides(data, settings) if settings else data
     return build_problem(data, source, lines)
 
 

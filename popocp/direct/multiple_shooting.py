@@ -9,8 +9,8 @@ import casadi as ca
 import numpy as np
 
 from popocp.direct.base import ipopt_options, summarise
-from popocp.solution import Solution
 from popocp.reduced import ReducedProblem
+from popocp.solution import Solution
 
 #: MUMPS fill-reducing ordering: METIS (5) was the fastest measured on this KKT structure.
 MUMPS_ORDERING = 5

@@ -9,8 +9,8 @@ import casadi as ca
 import numpy as np
 
 from popocp.direct.base import ipopt_options, summarise
-from popocp.solution import Solution
 from popocp.reduced import ReducedProblem
+from popocp.solution import Solution
 
 
 class _NumpyFunction(ca.Callback):
@@ -70,8 +70,11 @@ class ReducedSpace:
             return function
 
         objective = _NumpyFunction("f", [x_sp], [scalar], lambda x: [-problem.objective(u(x))], jacobian)
-        grad_f = _NumpyFunction("grad_f", [x_sp, empty], [scalar, x_sp],
-                                lambda x, p: [-problem.objective(u(x)), gradient(x)])
+        def value_and_gradient(x: np.ndarray, p: np.ndarray) -> list:
+            _, value, grad = problem.value_and_gradient(u(x))
+            return [-value, -grad.reshape(-1, 1)]
+
+        grad_f = _NumpyFunction("grad_f", [x_sp, empty], [scalar, x_sp], value_and_gradient)
         hess_lag = _NumpyFunction(
             "hess_lag", [x_sp, empty, scalar, empty], [ca.Sparsity.upper(n)],
             lambda x, p, lam_f, lam_g: [ca.triu(ca.DM(-lam_f.item() * problem.hessian(u(x))))],
@@ -85,5 +88,4 @@ class ReducedSpace:
         controls = np.clip(np.asarray(solution["x"]).reshape(shape), lower.reshape(shape), upper.reshape(shape))
         status, success, iterations, stats = summarise(solver)
         multipliers = -problem.adjoint(controls)[1:]
-        del keep
         return Solution(controls, status, success, iterations, multipliers, "discrete adjoint", stats)

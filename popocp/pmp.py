@@ -1,0 +1,387 @@
+"""Minimum-principle checker: is a given control optimal, by its adjoint and switching functions?
+
+For a control ``u`` the checker solves the state equation (1) forwards and
+the discrete adjoint of eq. (6) backwards (``π = −p``, ``π(T) = −w``) with its
+own RK4 stepper (at least ``substeps`` steps per control interval, optionally
+on a finer grid), and forms the switching functions of eq. (14),
+
+    I_c(t) = ⟨π(t), G_c ρ(t)⟩,
+
+the coefficients of ``u_c`` in the Hamiltonian H = ⟨π, F(u)ρ⟩ of eq. (4). The
+minimum principle (7), with the ε term of eqs. (16)-(17), asks on every
+interval for the regularised coefficient ``Ĩ_c = Ī_c + 2 ε u_c`` (``Ī_c`` the
+interval average, exactly the discrete gradient of J^ε divided by −ΔT) to be
+
+- ``> 0`` where ``u_c`` is at its lower bound,
+- ``< 0`` where it is at its upper bound,
+- ``0`` where it is in between (then ``u_c = −Ī_c/(2ε)`` clipped, eq. (17)).
+
+An interval on which ``I_c`` changes sign is a switching interval and may take
+any value. Where ``|Ĩ_c|`` stays below the tolerance over several intervals the
+control does not matter to first order: a candidate singular arc. The problem
+is autonomous, so H(t) is constant along an optimal trajectory; its variation
+is reported. For a direct multiple-shooting result the Ipopt multipliers of
+the dynamics constraints are compared with the adjoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from popocp.reduced import ReducedProblem
+from popocp.result import Result
+from popocp.solve import reduced_problem
+from popocp.spec import Problem
+from popocp.switching import switching_times
+
+MULTIPLIER_CONVENTION = (
+    "λ_k is CasADi's multiplier of g_k = Φ(ρ_k, u_k) − ρ_{k+1} in the Lagrangian f + λᵀg with f = −J^ε; "
+    "it equals π(t_{k+1}) = −p_{k+1}, the discrete adjoint of eq. (6) (cell values × dx)"
+)
+
+
+@dataclass(frozen=True)
+class CheckOptions:
+    """Tolerances of the checker.
+
+    Attributes
+    ----------
+    cells
+        Grid for the check (default: the solve's grid).
+    substeps
+        Minimum number of time samples of I per control interval.
+    rtol
+        |I| below ``rtol × max|Ī|`` counts as zero.
+    bound_tol
+        A control within ``bound_tol × (max − min)`` of a bound is on it.
+    singular_intervals
+        Minimum length, in intervals, of a candidate singular arc.
+    multiplier_rtol
+        Largest accepted relative difference between multipliers and adjoint.
+    """
+
+    cells: int | None = None
+    substeps: int = 8
+    rtol: float = 1e-3
+    bound_tol: float = 1e-3
+    singular_intervals: int = 3
+    multiplier_rtol: float = 1e-4
+
+
+@dataclass(frozen=True)
+class ControlCheck:
+    """The verdict for one control."""
+
+    name: str
+    classes: tuple[str, ...]
+    interval_average: np.ndarray
+    violations: tuple[int, ...]
+    singular_arcs: tuple[tuple[float, float], ...]
+    zero_crossings: tuple[float, ...]
+    jumps: tuple[float, ...]
+    jump_offsets: tuple[float | None, ...]
+
+    def counts(self) -> dict[str, int]:
+        """How many intervals fall into each class."""
+        return {c: self.classes.count(c) for c in ("lower", "upper", "interior", "switch", "flat", "violation")}
+
+
+@dataclass(frozen=True)
+class CheckReport:
+    """Everything the checker found; ``ok`` is the verdict."""
+
+    problem: Problem
+    cells: int
+    J: float
+    controls_checked: tuple[ControlCheck, ...]
+    t: np.ndarray
+    switching_functions: np.ndarray
+    controls: np.ndarray
+    hamiltonian: np.ndarray
+    hamiltonian_variation: float
+    hamiltonian_scale: float
+    multiplier_difference: float | None
+    multipliers_source: str
+    options: CheckOptions
+
+    @property
+    def violations(self) -> int:
+        """Number of (interval, control) pairs that violate the minimum principle."""
+        return sum(len(c.violations) for c in self.controls_checked)
+
+    @property
+    def ok(self) -> bool:
+        """No violation, and (where there are Ipopt multipliers) they agree with the adjoint."""
+        multipliers_ok = self.multiplier_difference is None or self.multiplier_difference <= self.options.multiplier_rtol
+        return self.violations == 0 and multipliers_ok
+
+    def verdict(self) -> str:
+        """One line."""
+        if self.ok:
+            return (f"OPTIMAL (first order): the minimum principle holds on every interval outside the switches "
+                    f"({self.cells} cells)")
+        parts = [f"{self.violations} violation(s) of the minimum principle"] if self.violations else []
+        if not (self.multiplier_difference is None or self.multiplier_difference <= self.options.multiplier_rtol):
+            parts.append(f"multipliers differ from the adjoint by {self.multiplier_difference:.2e}")
+        return "NOT OPTIMAL: " + "; ".join(parts)
+
+    def summary(self) -> dict[str, Any]:
+        """The content of ``check.json``."""
+        interval = self.problem.interval
+        return {
+            "ok": self.ok,
+            "verdict": self.verdict(),
+            "cells": self.cells,
+            "J": self.J,
+            "controls": {
+                c.name: {
+                    "counts": c.counts(),
+                    "violations": [{"interval": k, "t_start": k * interval, "t_end": (k + 1) * interval,
+                                    "u": float(self.controls[k, i]), "I_average": float(c.interval_average[k])}
+                                   for k in c.violations],
+                    "singular_arcs": [list(a) for a in c.singular_arcs],
+                    "zero_crossings_of_I": list(c.zero_crossings),
+                    "control_jumps": list(c.jumps),
+                    "jump_minus_nearest_crossing": list(c.jump_offsets),
+                    "classes": list(c.classes),
+                }
+                for i, c in enumerate(self.controls_checked)
+            },
+            "hamiltonian": {"variation": self.hamiltonian_variation, "scale": self.hamiltonian_scale,
+                            "relative_variation": self.hamiltonian_variation / self.hamiltonian_scale},
+            "multipliers": {"source": self.multipliers_source, "relative_difference": self.multiplier_difference,
+                            "convention": MULTIPLIER_CONVENTION},
+            "options": dataclasses.asdict(self.options),
+        }
+
+    def text(self) -> str:
+        """A readable report."""
+        lines = [self.verdict(), ""]
+        for c in self.controls_checked:
+            counts = ", ".join(f"{k} {v}" for k, v in c.counts().items() if v)
+            lines.append(f"{c.name}: {counts}")
+            if c.jumps or c.zero_crossings:
+                lines.append(f"  control jumps [h]       {_join(c.jumps)}")
+                lines.append(f"  zeros of I [h]          {_join(c.zero_crossings)}")
+                lines.append("  jump − nearest zero [h] " + (", ".join("–" if d is None else f"{d:+.4f}"
+                                                                        for d in c.jump_offsets) or "none"))
+            for k in c.violations:
+                lines.append(f"  VIOLATION on interval {k} [{k * self.problem.interval:.3f}, "
+                             f"{(k + 1) * self.problem.interval:.3f}] h: u = {self.controls[k, self._index(c)]:.4g}, "
+                             f"Ī = {c.interval_average[k]:.3e}")
+            for start, end in c.singular_arcs:
+                lines.append(f"  candidate singular arc (|I| ≈ 0): {start:.3f}–{end:.3f} h")
+        lines.append("")
+        lines.append(f"Hamiltonian H(t): variation {self.hamiltonian_variation:.3e} "
+                     f"({100 * self.hamiltonian_variation / self.hamiltonian_scale:.2f}% of J/T)")
+        if self.multiplier_difference is None:
+            lines.append(f"multipliers: {self.multipliers_source or 'none given'} (nothing to compare)")
+        else:
+            lines.append(f"multipliers ({self.multipliers_source}) against the adjoint: relative difference "
+                         f"{self.multiplier_difference:.2e}")
+            lines.append(f"  convention: {MULTIPLIER_CONVENTION}")
+        return "\n".join(lines)
+
+    def _index(self, control: ControlCheck) -> int:
+        return [c.name for c in self.controls_checked].index(control.name)
+
+    def plot(self):
+        """u_c and I_c on shared time axes."""
+        import matplotlib.pyplot as plt
+
+        n = len(self.controls_checked)
+        figure, axes = plt.subplots(n, 1, sharex=True, figsize=(7, 2.0 * n + 0.6), constrained_layout=True)
+        edges = np.linspace(0, self.problem.horizon, self.problem.intervals + 1)
+        for i, (ax, c) in enumerate(zip(np.atleast_1d(axes), self.controls_checked)):
+            ax.stairs(self.controls[:, i], edges, baseline=None, color=f"C{i}", label=c.name)
+            ax.set_ylabel(c.name)
+            twin = ax.twinx()
+            twin.plot(self.t, self.switching_functions[i], color="k", lw=0.9, label=f"I_{c.name}")
+            twin.axhline(0, color="0.6", lw=0.6)
+            twin.set_ylabel(f"I ({c.name})")
+            for k in c.violations:
+                ax.axvspan(edges[k], edges[k + 1], color="r", alpha=0.25)
+        np.atleast_1d(axes)[-1].set_xlabel("t [h]")
+        np.atleast_1d(axes)[0].set_title(self.verdict(), fontsize="small")
+        return figure
+
+
+def _join(values) -> str:
+    return ", ".join(f"{t:.4f}" for t in values) or "none"
+
+
+def check(
+    source: Result | Problem,
+    controls: np.ndarray | None = None,
+    multipliers: np.ndarray | None = None,
+    multipliers_source: str = "",
+    options: CheckOptions = CheckOptions(),
+) -> CheckReport:
+    """Check the minimum principle for a control (see the module docstring).
+
+    Parameters
+    ----------
+    source
+        A :class:`~popocp.Result` (its controls and multipliers are checked),
+        or the :class:`~popocp.Problem` that ``controls`` are for.
+    controls
+        ``(K, C)`` piecewise-constant control (with a Problem).
+    multipliers
+        ``(K, N*M)`` dynamics multipliers on the problem's own grid (from a
+        direct solve), compared with the adjoint when ``multipliers_source``
+        is ``"ipopt"``.
+    options
+        Grid and tolerances.
+
+    Returns
+    -------
+    CheckReport
+    """
+    if isinstance(source, Result):
+        problem, controls = source.problem, source.controls
+        multipliers, multipliers_source = source.multipliers, source.multipliers_source
+    else:
+        problem = source
+        if controls is None:
+            raise ValueError("check(problem, controls): controls are required with a Problem")
+    controls = np.asarray(controls, dtype=float)
+    coarse = reduced_problem(problem)
+    base = reduced_problem(problem, cells=options.cells) if options.cells else coarse
+    sampled = dataclasses.replace(base, steps=max(base.steps, options.substeps))
+    n = sampled.steps
+    states = sampled.forward(controls, substeps=True)
+    costates = sampled.adjoint(controls, substeps=True)
+    t = np.linspace(0.0, problem.horizon, problem.intervals * n + 1)
+    operators = sampled.discretization.operators[1]
+    # I_c(t_j) = ⟨π, G_c ρ⟩ = −p_jᵀ B_c ρ_j
+    switching = np.array([-np.einsum("ij,ij->i", costates, (b @ states.T).T) for b in operators])
+    boundaries_states = states[::n]
+    boundaries_costates = costates[::n]
+    average = -sampled.switching_integrals(controls, boundaries_states, boundaries_costates) / sampled.interval
+    checks = tuple(
+        _check_control(control, i, controls[:, i], average[:, i], switching[i], problem, options, n)
+        for i, control in enumerate(problem.controls)
+    )
+    hamiltonian = _hamiltonian(sampled, controls, states, costates)
+    J = sampled.terminal_value(boundaries_states)
+    difference = None
+    if multipliers is not None and multipliers_source == "ipopt":
+        adjoint = coarse.adjoint(controls)[1:]
+        difference = float(np.linalg.norm(multipliers + adjoint) / np.linalg.norm(adjoint))
+    return CheckReport(
+        problem=problem,
+        cells=sampled.discretization.grid.cells,
+        J=J,
+        controls_checked=checks,
+        t=t,
+        switching_functions=switching,
+        controls=controls,
+        hamiltonian=hamiltonian,
+        hamiltonian_variation=float(np.max(hamiltonian) - np.min(hamiltonian)),
+        hamiltonian_scale=max(abs(J) / problem.horizon, 1e-300),
+        multiplier_difference=difference,
+        multipliers_source=multipliers_source,
+        options=options,
+    )
+
+
+def _hamiltonian(reduced: ReducedProblem, controls: np.ndarray, states: np.ndarray, costates: np.ndarray) -> np.ndarray:
+    """H(t_j) = ⟨π, F(u)ρ⟩ = −p_jᵀ A(u_k) ρ_j at the samples inside every interval k."""
+    n = reduced.steps
+    values = []
+    for k, u in enumerate(controls):
+        a = reduced.discretization.operator(u)
+        block = slice(k * n, (k + 1) * n)
+        values.append(-np.einsum("ij,ij->i", costates[block], (a @ states[block].T).T))
+    return np.concatenate(values)
+
+
+def _check_control(control, index, values, average, samples, problem, options, n) -> ControlCheck:
+    width = control.upper - control.lower
+    scale = max(float(np.max(np.abs(average))), 1e-300)
+    tol = options.rtol * scale
+    regularised = average + 2 * problem.epsilon * values
+    at_lower = values <= control.lower + options.bound_tol * width
+    at_upper = values >= control.upper - options.bound_tol * width
+    classes = []
+    for k in range(problem.intervals):
+        window = samples[k * n: (k + 1) * n + 1]
+        switch = np.max(window) > tol and np.min(window) < -tol
+        if switch:
+            classes.append("switch")
+        elif abs(regularised[k]) <= tol:
+            classes.append("flat")
+        elif at_lower[k]:
+            classes.append("lower" if regularised[k] > 0 else "violation")
+        elif at_upper[k]:
+            classes.append("upper" if regularised[k] < 0 else "violation")
+        else:
+            classes.append("violation")  # interior although Ĩ ≠ 0: eq. (17) would clip it to a bound
+    # a jump of the control next to a switching interval belongs to that switch
+    for k, c in enumerate(classes):
+        if c == "violation" and any(classes[j] == "switch" for j in (k - 1, k + 1) if 0 <= j < len(classes)) \
+                and _adjacent_jump(values, k, width, options.bound_tol):
+            classes[k] = "switch"
+    violations = tuple(k for k, c in enumerate(classes) if c == "violation")
+    arcs = _runs(classes, "flat", options.singular_intervals, problem.interval)
+    crossings = _zero_crossings(samples, tol, problem.horizon / (problem.intervals * n), n)
+    jumps = tuple(switching_times(values, control.lower, control.upper, problem.interval))
+    offsets = tuple(min((j - z for z in crossings), key=abs) if crossings else None for j in jumps)
+    return ControlCheck(control.name, tuple(classes), average, violations, arcs, crossings, jumps, offsets)
+
+
+def _adjacent_jump(values: np.ndarray, k: int, width: float, tol: float) -> bool:
+    neighbours = [values[j] for j in (k - 1, k + 1) if 0 <= j < values.size]
+    return any(abs(v - values[k]) > tol * width for v in neighbours)
+
+
+def _runs(classes: list[str], kind: str, minimum: int, interval: float) -> tuple[tuple[float, float], ...]:
+    runs, start = [], None
+    for k, c in enumerate([*classes, None]):
+        if c == kind and start is None:
+            start = k
+        elif c != kind and start is not None:
+            if k - start >= minimum:
+                runs.append((start * interval, k * interval))
+            start = None
+    return tuple(runs)
+
+
+def _zero_crossings(samples: np.ndarray, tol: float, dt: float, n: int) -> tuple[float, ...]:
+    """Sign changes of I between samples beyond ±tol at most one control interval apart (linear interpolation)."""
+    significant = np.flatnonzero(np.abs(samples) > tol)
+    crossings = []
+    for a, b in itertools.pairwise(significant):
+        if np.sign(samples[a]) != np.sign(samples[b]) and b - a <= n:
+            j = a + int(np.flatnonzero(np.sign(samples[a:b + 1]) != np.sign(samples[a]))[0]) - 1
+            fraction = samples[j] / (samples[j] - samples[j + 1])
+            crossings.append(float((j + fraction) * dt))
+    return tuple(crossings)
+
+
+def load_result_dir(directory: str | Path) -> tuple[Problem, np.ndarray, np.ndarray | None, str]:
+    """``(problem, controls, multipliers, multipliers_source)`` from a directory written by ``Result.save``."""
+    import json
+
+    from popocp.errors import SpecError
+    from popocp.io import read_controls_csv
+    from popocp.spec import load
+
+    directory = Path(directory)
+    for name in ("spec.yaml", "controls.csv", "summary.json"):
+        if not (directory / name).exists():
+            raise SpecError(f"not a result directory (no {name})", source=str(directory))
+    problem = load(directory / "spec.yaml")
+    controls = read_controls_csv(directory / "controls.csv", problem.control_names, problem.horizon, problem.intervals)
+    summary = json.loads((directory / "summary.json").read_text())
+    multipliers = None
+    if (directory / "density.npz").exists():
+        with np.load(directory / "density.npz") as data:
+            multipliers = data.get("multipliers")
+    return problem, controls, multipliers, summary.get("multipliers_source", "")
