@@ -22,5 +22,5 @@ from popocp.result import Result
 from popocp.solve import solve
 from popocp.spec import Problem, SpecWarning, build_problem, load
 
-__all__ = ["CheckOptions", "CheckReport", "Comparison", "Problem", "Result", "SpecError", "SpecWarning",
-           "__version__", "build_problem", "check", "compare", "load", "solve"]
+__all__ = ["AgentSimulation", "CheckOptions", "CheckReport", "Comparison", "Problem", "Result", "SpecError", "SpecWarning",
+           "__version__", "build_problem", "check", "compare", "load", "simulate", "solve"]

@@ -1,4 +1,4 @@
-"""Command line: ``popocp solve | compare | check | convergence``.
+"""Command line: ``popocp solve | compare | check | simulate | convergence``.
 
 Exit codes: 0 solved, 1 the solver did not converge (files are still
 written and ``status`` says why), 2 bad input (one line on stderr).
@@ -40,14 +40,23 @@ def _parser() -> argparse.ArgumentParser:
     common(comp)
     comp.add_argument("-o", "--output", type=Path, help="output directory (default: runs/<problem name>-compare)")
 
+    def controlled(sub: argparse.ArgumentParser) -> None:
+        sub.add_argument("source", type=Path, help="a result directory (from popocp solve) or a spec (with --controls)")
+        sub.add_argument("--controls", type=Path, metavar="FILE.csv", help="controls to use with SPEC")
+        sub.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
+                         help="override a spec value")
+        sub.add_argument("-o", "--output", type=Path, help="output directory (default: the result directory, "
+                                                            "or runs/<problem name>-<command>)")
+
     chk = commands.add_parser("check", help="minimum-principle check of a result directory or of SPEC --controls FILE")
-    chk.add_argument("source", type=Path, help="a result directory (from popocp solve) or a spec (with --controls)")
-    chk.add_argument("--controls", type=Path, metavar="FILE.csv", help="controls to check against SPEC")
+    controlled(chk)
     chk.add_argument("--cells", type=int, help="check on this many cells (default: the solve's grid)")
-    chk.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
-                     help="override a spec value (with a spec)")
-    chk.add_argument("-o", "--output", type=Path, help="output directory (default: the result directory, "
-                                                        "or runs/<problem name>-check)")
+
+    sim = commands.add_parser("simulate", help="Monte Carlo of individual robots under a result's or a file's controls")
+    controlled(sim)
+    sim.add_argument("--robots", type=int, default=100_000, help="number of robots (default 100000)")
+    sim.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    sim.add_argument("--dt", type=float, help="RK4 step for positions (only for velocities that depend on x)")
 
     conv = commands.add_parser("convergence", help="J and switching times against cells for each scheme")
     common(conv)
@@ -63,7 +72,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     warnings.showwarning = _one_line_warning
     args = _parser().parse_args(argv)
     try:
-        return {"solve": _solve, "compare": _compare, "check": _check, "convergence": _convergence}[args.command](args)
+        return {"solve": _solve, "compare": _compare, "check": _check, "simulate": _simulate,
+                "convergence": _convergence}[args.command](args)
     except SpecError as error:
         print(f"popocp: error: {error}", file=sys.stderr)
         return 2
@@ -130,34 +140,60 @@ def _compare(args) -> int:
     return 0 if comparison.direct.success and comparison.indirect.success else 1
 
 
-def _check(args) -> int:
-    from popocp.io import read_controls_csv, write_json
-    from popocp.plots import save_figure
-    from popocp.pmp import CheckOptions, check, load_result_dir
+def _controlled_source(args, command: str):
+    """``(problem, controls, multipliers, multipliers_source, output directory)`` of ``check``/``simulate``."""
+    from popocp.io import read_controls_csv
+    from popocp.pmp import load_result_dir
     from popocp.spec import load
 
-    if args.cells is not None and args.cells < 1:
-        raise SpecError(f"--cells must be positive (got {args.cells})", source="command line")
     if args.source.is_dir():
         if args.controls is not None:
             raise SpecError("--controls is for a spec, not a result directory", source=str(args.source))
         problem, controls, multipliers, source = load_result_dir(args.source)
         problem = problem.with_settings(args.settings) if args.settings else problem
-        default_output = args.source
-    else:
-        if args.controls is None:
-            raise SpecError("give a result directory, or a spec with --controls FILE.csv", source=str(args.source))
-        problem = load(args.source, args.settings)
-        controls = read_controls_csv(args.controls, problem.control_names, problem.horizon, problem.intervals)
-        multipliers, source = None, ""
-        default_output = Path("runs") / f"{problem.name}-check"
+        return problem, controls, multipliers, source, args.output or args.source
+    if args.controls is None:
+        raise SpecError("give a result directory, or a spec with --controls FILE.csv", source=str(args.source))
+    problem = load(args.source, args.settings)
+    controls = read_controls_csv(args.controls, problem.control_names, problem.horizon, problem.intervals)
+    return problem, controls, None, "", args.output or Path("runs") / f"{problem.name}-{command}"
+
+
+def _check(args) -> int:
+    from popocp.io import write_json
+    from popocp.plots import save_figure
+    from popocp.pmp import CheckOptions, check
+
+    if args.cells is not None and args.cells < 1:
+        raise SpecError(f"--cells must be positive (got {args.cells})", source="command line")
+    problem, controls, multipliers, source, directory = _controlled_source(args, "check")
     report = check(problem, controls, multipliers, source, CheckOptions(cells=args.cells))
-    directory = args.output or default_output
     write_json(directory / "check.json", report.summary())
     save_figure(report.plot(), directory / "check.png")
     print(report.text())
     print(f"written to {directory}")
     return 0 if report.ok else 1
+
+
+def _simulate(args) -> int:
+    from popocp.agents import simulate
+    from popocp.io import write_json
+    from popocp.plots import save_figure
+
+    if args.robots < 2:
+        raise SpecError(f"--robots must be at least 2 (got {args.robots})", source="command line")
+    if args.dt is not None and args.dt <= 0:
+        raise SpecError(f"--dt must be positive (got {args.dt})", source="command line")
+    problem, controls, _, _, directory = _controlled_source(args, "simulate")
+    try:
+        run = simulate(problem, controls, robots=args.robots, seed=args.seed, dt=args.dt)
+    except ValueError as error:
+        raise SpecError(str(error), source="command line") from None
+    write_json(directory / "simulate.json", run.summary())
+    save_figure(run.plot(), directory / "simulate.png")
+    print(run.text())
+    print(f"written to {directory}")
+    return 0
 
 
 def _convergence(args) -> int:

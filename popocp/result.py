@@ -15,6 +15,9 @@ from popocp.io import write_atomic, write_controls_csv, write_json, write_npz
 from popocp.spec import Problem
 from popocp.switching import switching_times
 
+#: Snapshot times as fractions of T: 0.6, 1.2, 1.8, 2.4 and 3 h for the paper (Figs. 4-5).
+SNAPSHOT_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
+
 
 @dataclass(frozen=True)
 class Start:
@@ -139,6 +142,6 @@ class Result:
 
         return plots.overview(self)
 
-    def snapshot_indices(self, fractions: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)) -> list[int]:
+    def snapshot_indices(self, fractions: tuple[float, ...] = SNAPSHOT_FRACTIONS) -> list[int]:
         """Indices into ``t`` nearest to the given fractions of T (0.6, 1.2, 1.8, 2.4, 3 h for the paper)."""
         return [int(np.argmin(np.abs(self.t - f * self.problem.horizon))) for f in fractions]
