@@ -29,7 +29,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
-from itertools import combinations_with_replacement
 
 import numpy as np
 import scipy.sparse as sp
@@ -72,12 +71,8 @@ class ReducedProblem:
         return self.interval / self.steps
 
     @cached_property
-    def _control_operators(self) -> tuple[sp.csr_matrix, ...]:
-        return self.discretization.operators[1]
-
-    @cached_property
-    def _control_operators_t(self) -> tuple[sp.csr_matrix, ...]:
-        return tuple(b.T.tocsr() for b in self._control_operators)
+    def _operators(self) -> _AffineOperator:
+        return _AffineOperator.build(*self.discretization.operators)
 
     # ------------------------------------------------------------------ sweeps
     def forward(self, controls: np.ndarray, substeps: bool = False) -> np.ndarray:
@@ -88,7 +83,7 @@ class ReducedProblem:
         out[0] = rho
         row = 1
         for u in controls:
-            a = self.discretization.operator(u)
+            a = self._operators.at(u)
             for _ in range(self.steps):
                 rho = _rk4(a, rho, self.h)
                 if substeps:
@@ -107,7 +102,7 @@ class ReducedProblem:
         out[-1] = p
         row = out.shape[0] - 2
         for k in range(self.intervals - 1, -1, -1):
-            at = self.discretization.operator(controls[k]).T.tocsr()
+            at = self._operators.at(controls[k], transpose=True)
             for _ in range(self.steps):
                 p = _rk4(at, p, self.h)
                 if substeps:
@@ -139,12 +134,11 @@ class ReducedProblem:
         numpy.ndarray
             ``(K, C)``; equal to ``−ΔT × I_c`` on interval k in the notation of eq. (14).
         """
-        out = np.empty((self.intervals, self.discretization.model.n_controls))
+        operators = self._operators
+        out = np.empty((self.intervals, operators.n_controls))
         for k, u in enumerate(controls):
-            a = self.discretization.operator(u)
-            for c, b in enumerate(self._control_operators):
-                _, tangent = _rk4_tangent_steps(a, b, states[k], np.zeros_like(states[k]), self.h, self.steps)
-                out[k, c] = costates[k + 1] @ tangent
+            _, firsts, _ = _rk4_derivatives(operators.at(u), operators.stacked, states[k], self.h, self.steps)
+            out[k] = costates[k + 1] @ firsts
         return out
 
     def value_and_gradient(self, controls: np.ndarray) -> tuple[float, float, np.ndarray]:
@@ -163,32 +157,34 @@ class ReducedProblem:
     def hessian(self, controls: np.ndarray) -> np.ndarray:
         """Exact ``∂²J^ε/∂u²``, shape ``(K*C, K*C)`` with index ``k*C + c``."""
         controls = self._check(controls)
-        n_controls = self.discretization.model.n_controls
+        operators = self._operators
+        n_controls = operators.n_controls
         size = self.intervals * n_controls
         states = self.forward(controls)
         costates = self.adjoint(controls)
         hessian = np.zeros((size, size))
-        sensitivities = np.zeros((size, states.shape[1]))  # row (k, c): ∂ρ_l/∂u_{k,c}
-        pairs = list(combinations_with_replacement(range(n_controls), 2))
+        sensitivities = np.zeros((states.shape[1], size))  # column (k, c): ∂ρ_l/∂u_{k,c}
+        rows, cols = np.triu_indices(n_controls)
         for l, u in enumerate(controls):
-            a = self.discretization.operator(u)
-            at = a.T.tocsr()
+            a = operators.at(u)
             done = l * n_controls
             block = slice(done, done + n_controls)
-            firsts, seconds = _rk4_second_steps(a, self._control_operators, pairs, states[l], self.h, self.steps)
-            for (c, d), second in zip(pairs, seconds):
-                hessian[done + c, done + d] = hessian[done + d, done + c] = costates[l + 1] @ second
+            _, firsts, seconds = _rk4_derivatives(a, operators.stacked, states[l], self.h, self.steps, second=True)
+            diagonal = np.zeros((n_controls, n_controls))
+            diagonal[rows, cols] = costates[l + 1] @ seconds
+            diagonal[cols, rows] = diagonal[rows, cols]
+            hessian[block, block] = diagonal
             if done:
-                for d, bt in enumerate(self._control_operators_t):
-                    _, q = _rk4_tangent_steps(at, bt, costates[l + 1], np.zeros_like(costates[l + 1]), self.h, self.steps)
-                    row = sensitivities[:done] @ q
-                    hessian[done + d, :done] = row
-                    hessian[:done, done + d] = row
-                previous = sensitivities[:done].T
+                _, q, _ = _rk4_derivatives(operators.at(u, transpose=True), operators.stacked_transpose,
+                                           costates[l + 1], self.h, self.steps)
+                cross = sensitivities[:, :done].T @ q  # (done, C)
+                hessian[:done, block] = cross
+                hessian[block, :done] = cross.T
+                previous = np.ascontiguousarray(sensitivities[:, :done])
                 for _ in range(self.steps):
                     previous = _rk4(a, previous, self.h)
-                sensitivities[:done] = previous.T
-            sensitivities[block] = np.asarray(firsts)
+                sensitivities[:, :done] = previous
+            sensitivities[:, block] = firsts
         hessian[np.diag_indices(size)] -= 2 * self.epsilon * self.interval
         return hessian
 
@@ -200,76 +196,82 @@ class ReducedProblem:
         return controls
 
 
+@dataclass(frozen=True)
+class _AffineOperator:
+    """``A(u) = A_0 + Σ_c u_c B_c`` on one common sparsity pattern, so that A(u) costs one vector sum."""
+
+    pattern: sp.csr_matrix
+    constant: np.ndarray
+    per_control: np.ndarray  # (C, nnz)
+    stacked: sp.csr_matrix  # [B_0; B_1; ...]: (C*n, n)
+    stacked_transpose: sp.csr_matrix  # [B_0ᵀ; B_1ᵀ; ...]
+
+    @property
+    def n_controls(self) -> int:
+        return self.per_control.shape[0]
+
+    @classmethod
+    def build(cls, constant: sp.csr_matrix, per_control: tuple[sp.csr_matrix, ...]) -> _AffineOperator:
+        pattern = abs(constant) + sum((abs(b) for b in per_control), sp.csr_matrix(constant.shape))
+        pattern = sp.csr_matrix(pattern)
+        pattern.sort_indices()
+        n = pattern.shape[1]
+        keys = np.repeat(np.arange(pattern.shape[0]), np.diff(pattern.indptr)) * n + pattern.indices
+
+        def aligned(matrix: sp.spmatrix) -> np.ndarray:
+            coo = sp.coo_matrix(matrix)
+            out = np.zeros(keys.size)
+            np.add.at(out, np.searchsorted(keys, coo.row.astype(np.int64) * n + coo.col), coo.data)
+            return out
+
+        return cls(pattern, aligned(constant), np.array([aligned(b) for b in per_control]),
+                   sp.vstack(per_control, format="csr"), sp.vstack([b.T for b in per_control], format="csr"))
+
+    def at(self, u: np.ndarray, transpose: bool = False) -> sp.spmatrix:
+        """``A(u)`` (or its transpose, the same arrays read as CSC)."""
+        data = self.constant + np.asarray(u) @ self.per_control
+        kind = sp.csc_matrix if transpose else sp.csr_matrix
+        shape = self.pattern.shape[::-1] if transpose else self.pattern.shape
+        return kind((data, self.pattern.indices, self.pattern.indptr), shape=shape, copy=False)
+
+
 def _rk4(a: sp.spmatrix, x: np.ndarray, h: float) -> np.ndarray:
-    """One classical RK4 step of ``x' = a x``."""
-    k1 = a @ x
-    k2 = a @ (x + 0.5 * h * k1)
-    k3 = a @ (x + 0.5 * h * k2)
-    k4 = a @ (x + h * k3)
-    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    """One classical RK4 step of ``x' = a x`` (``x`` a vector or a matrix of columns).
 
-
-_STAGE_WEIGHTS = (1.0, 2.0, 2.0, 1.0)
-_STAGE_SHIFTS = (0.0, 0.5, 0.5, 1.0)
-
-
-def _rk4_tangent_steps(
-    a: sp.spmatrix, b: sp.spmatrix, x: np.ndarray, dx: np.ndarray, h: float, steps: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """``steps`` RK4 steps of ``x' = (a + s b) x`` and their derivative in ``s`` at ``s = 0``.
-
-    Returns ``(x_next, dx_next)`` with ``dx_next = T^n dx + (∂/∂s T(h(a + s b))^n) x``.
+    For a linear system RK4 is exactly the Taylor polynomial
+    ``T(ha) = I + ha + (ha)²/2 + (ha)³/6 + (ha)⁴/24``, evaluated here in Horner form.
     """
-    for _ in range(steps):
-        k = dk = None
-        x_next, dx_next = x.copy(), dx.copy()
-        for weight, shift in zip(_STAGE_WEIGHTS, _STAGE_SHIFTS):
-            y = x if k is None else x + shift * h * k
-            dy = dx if dk is None else dx + shift * h * dk
-            k, dk = a @ y, a @ dy + b @ y
-            x_next += (h / 6.0) * weight * k
-            dx_next += (h / 6.0) * weight * dk
-        x, dx = x_next, dx_next
-    return x, dx
+    y = x
+    for j in (4.0, 3.0, 2.0, 1.0):
+        y = x + (h / j) * (a @ y)
+    return y
 
 
-def _rk4_second_steps(
-    a: sp.spmatrix,
-    bs: tuple[sp.spmatrix, ...],
-    pairs: list[tuple[int, int]],
-    x: np.ndarray,
-    h: float,
-    steps: int,
-) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """First and mixed second derivatives of ``T(h A(u))^n x`` in the controls.
+def _rk4_derivatives(
+    a: sp.spmatrix, stacked: sp.csr_matrix, x: np.ndarray, h: float, steps: int, second: bool = False
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """``P x`` and its first (and second) derivatives in the controls, ``P = T(h A(u))^n``.
 
-    Returns ``([∂_c P x for c], [∂_c ∂_d P x for (c, d) in pairs])``; ``x`` does
-    not depend on ``u``.
+    ``stacked`` is ``[B_0; …; B_{C−1}]``, the derivative of ``A`` in each control
+    (or of ``Aᵀ`` when ``a`` is a transpose). Returns ``(P x, D, S)`` with
+    ``D[:, c] = ∂_c P x`` and ``S[:, j] = ∂_c ∂_d P x`` for the pairs ``c ≤ d`` in
+    ``numpy.triu_indices`` order (None unless ``second``). The Horner form of
+    :func:`_rk4` is differentiated step by step.
     """
-    firsts = [np.zeros_like(x) for _ in bs]
-    seconds = [np.zeros_like(x) for _ in pairs]
+    n = x.size
+    controls = stacked.shape[0] // n
+    rows, cols = np.triu_indices(controls)
+    first = np.zeros((n, controls))
+    both = np.zeros((n, rows.size)) if second else None
     for _ in range(steps):
-        k = None
-        dk: list[np.ndarray] = []
-        ddk: list[np.ndarray] = []
-        x_next = x.copy()
-        f_next = [f.copy() for f in firsts]
-        s_next = [s.copy() for s in seconds]
-        for weight, shift in zip(_STAGE_WEIGHTS, _STAGE_SHIFTS):
-            if k is None:
-                y, dy, ddy = x, firsts, seconds
-            else:
-                y = x + shift * h * k
-                dy = [f + shift * h * g for f, g in zip(firsts, dk)]
-                ddy = [s + shift * h * g for s, g in zip(seconds, ddk)]
-            k = a @ y
-            dk = [a @ dy_c + b @ y for dy_c, b in zip(dy, bs)]
-            ddk = [a @ ddy_cd + bs[c] @ dy[d] + bs[d] @ dy[c] for ddy_cd, (c, d) in zip(ddy, pairs)]
-            scale = (h / 6.0) * weight
-            x_next += scale * k
-            for f, g in zip(f_next, dk):
-                f += scale * g
-            for s, g in zip(s_next, ddk):
-                s += scale * g
-        x, firsts, seconds = x_next, f_next, s_next
-    return firsts, seconds
+        z, dz, ddz = x, first, both
+        for j in (4.0, 3.0, 2.0, 1.0):
+            c = h / j
+            b_z = (stacked @ z).reshape(controls, n).T  # B_c z
+            if second:
+                b_dz = (stacked @ dz).reshape(controls, n, controls)  # [c, :, d] = B_c dz_d
+                ddz = both + c * (a @ ddz + (b_dz[rows, :, cols] + b_dz[cols, :, rows]).T)
+            dz = first + c * (a @ dz + b_z)
+            z = x + c * (a @ z)
+        x, first, both = z, dz, ddz
+    return x, first, both

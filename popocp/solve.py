@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -129,7 +130,7 @@ def solve(
         solution = run_solver(reduced, start)
         evaluation = evaluate(reduced, solution.controls)
         starts.append(Start(label, evaluation.J_eps, solution.status, solution.iterations))
-        if best is None or evaluation.J_eps > best[2].J_eps + 1e-12:
+        if best is None or evaluation.J_eps > best[2].J_eps + 1e-9 * abs(best[2].J_eps):  # ties keep the first
             best = (label, solution, evaluation)
 
     for label, start in guesses:
@@ -172,13 +173,22 @@ def solve(
 
 def _solver(problem: Problem, method: str, verbose: bool) -> tuple[Callable[[ReducedProblem, np.ndarray], Solution], str]:
     """The solver of one start for ``method``, and its name for reports."""
-    if method == "direct":
-        transcription = TRANSCRIPTIONS[problem.transcription]()
-        return (lambda reduced, start: transcription.solve(reduced, start, problem.ipopt_options, verbose),
-                transcription.name)
     options = NCGOptions(**problem.ncg_options)
     progress = _print_ncg_iteration if verbose else None
-    return (lambda reduced, start: projected_ncg(reduced, start, options, progress)), "projected NCG"
+    if method == "indirect":
+        return (lambda reduced, start: projected_ncg(reduced, start, options, progress)), "projected NCG"
+    transcription = TRANSCRIPTIONS[problem.transcription]()
+    if problem.presolve == "none":
+        return (lambda reduced, start: transcription.solve(reduced, start, problem.ipopt_options, verbose),
+                transcription.name)
+
+    def presolved(reduced: ReducedProblem, start: np.ndarray) -> Solution:
+        guess = projected_ncg(reduced, start, options, progress)
+        solution = transcription.solve(reduced, guess.controls, problem.ipopt_options, verbose)
+        return dataclasses.replace(solution, stats={**solution.stats, "presolve_iterations": guess.iterations,
+                                                    "presolve_J_eps": float(guess.cost_history[-1, 1])})
+
+    return presolved, f"{transcription.name} (NCG presolve)"
 
 
 def _print_ncg_iteration(iteration: int, J: float, J_eps: float, projected_gradient: float) -> None:

@@ -39,7 +39,7 @@ DEFAULTS: dict[str, Any] = {
     "intervals": 100,
     "epsilon": 0.0,
     "discretization": {"cells": 100, "scheme": "upwind5", "fine_factor": 16},
-    "transcription": {"method": "reduced", "steps_per_interval": "auto"},
+    "transcription": {"method": "reduced", "steps_per_interval": "auto", "presolve": "ncg"},
     "multistart": {"random": 0, "shifts": [], "seed": 0},
     "solver": {"ipopt": {}, "ncg": {}},
 }
@@ -88,6 +88,7 @@ class Problem:
     fine_factor: int
     transcription: str
     steps_per_interval: int | None
+    presolve: str
     ipopt_options: Mapping[str, Any]
     ncg_options: Mapping[str, Any]
     multistart_random: int
@@ -311,6 +312,7 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[tuple, int] 
         fine_factor=int(disc["fine_factor"]),
         transcription=transcription["method"],
         steps_per_interval=None if steps == "auto" else int(steps),
+        presolve=transcription["presolve"],
         ipopt_options=dict(merged["solver"]["ipopt"]),
         ncg_options=dict(merged["solver"]["ncg"]),
         multistart_random=int(merged["multistart"]["random"]),

@@ -35,7 +35,13 @@ def test_transcriptions_reach_the_same_optimum(small_solutions):
     reduced, shooting = results["reduced"], results["multiple_shooting"]
     assert reduced.success and shooting.success
     assert reduced.J_eps == pytest.approx(shooting.J_eps, rel=1e-7)
-    np.testing.assert_allclose(reduced.controls, shooting.controls, atol=1e-4)
+    # Where J^ε is flat in a control (|∂J^ε/∂u| ~ 1e-8: no mass to switch), an interior-point method stops
+    # at u ~ μ/|∂J^ε/∂u| off the bound; elsewhere the controls agree closely.
+    gradient = reduced_problem(reduced.problem).gradient(reduced.controls)
+    decisive = np.abs(gradient) > 1e-6
+    assert decisive.sum() > reduced.controls.size // 2
+    np.testing.assert_allclose(reduced.controls[decisive], shooting.controls[decisive], atol=1e-4)
+    np.testing.assert_allclose(reduced.controls[~decisive], shooting.controls[~decisive], atol=2e-3)
 
 
 def test_ipopt_multipliers_equal_the_discrete_adjoint(small_solutions):
