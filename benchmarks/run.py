@@ -1,0 +1,229 @@
+"""popocp benchmarks: writes benchmarks/RESULTS.md (a table) and benchmarks/results.json.
+
+Usage (from the repository root, after ``pip install -e . rockit-meco``):
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/run.py [--quick] [--cases paper,scaling,options,peer]
+
+Every job runs in a fresh Python process (benchmarks/worker.py), so import and
+build costs are counted and peak memory is the job's own. End-to-end times are
+the wall time of that process (start-up, import, load, build, solve, write).
+These are benchmarks, not tests: CI does not run them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+SPEC = "problems/milutinovic_lima_2006.yaml"
+SINGLE = ["multistart.shifts=[]"]
+
+
+def run_job(job: dict, threads: int = 1, timeout: float = 3600) -> dict:
+    """Run one job in a fresh process; adds its wall time."""
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MPLBACKEND": "Agg",
+           "PYTHONPATH": f"{HERE}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    clock = time.perf_counter()
+    try:
+        done = subprocess.run([sys.executable, str(HERE / "worker.py"), json.dumps(job)], cwd=ROOT, env=env,
+                              capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return {"error": f"timeout after {timeout:.0f} s", "wall_s": timeout}
+    wall = time.perf_counter() - clock
+    if done.returncode != 0:
+        return {"error": done.stderr.strip().splitlines()[-1] if done.stderr.strip() else f"exit {done.returncode}",
+                "wall_s": wall}
+    return {**json.loads(done.stdout.strip().splitlines()[-1]), "wall_s": wall}
+
+
+def repeated(job: dict, repeats: int, threads: int = 1) -> dict:
+    """Median wall and solve time over ``repeats`` runs (the other fields from the last run)."""
+    runs = [run_job(job, threads) for _ in range(repeats)]
+    last = dict(runs[-1])
+    for key in ("wall_s", "solve_s", "build_s"):
+        values = [r[key] for r in runs if key in r]
+        if values:
+            last[key] = statistics.median(values)
+            last[f"{key}_all"] = values
+    last["repeats"] = repeats
+    return last
+
+
+def paper_cases(repeats: int) -> list[dict]:
+    rows = []
+    for method in ("direct", "indirect"):
+        for label, settings in (("single start", SINGLE), ("spec multi-start (3 starts)", [])):
+            job = {"kind": "solve", "spec": SPEC, "settings": settings, "method": method, "write": True}
+            rows.append({"case": f"paper, {method}, {label}", **repeated(job, repeats)})
+    return rows
+
+
+def scaling_cases(cells: list[int], repeats: int) -> list[dict]:
+    rows = []
+    for method in ("direct", "indirect"):
+        for m in cells:
+            job = {"kind": "solve", "spec": SPEC, "settings": [*SINGLE, f"discretization.cells={m}"], "method": method}
+            rows.append({"case": f"scaling, {method}", "cells": m, **repeated(job, repeats if m <= 400 else 1)})
+    return rows
+
+
+def option_cases(cells: int, shooting_cells: int) -> list[dict]:
+    """Transcriptions and Ipopt options; full-space multiple shooting on a coarser grid (it is slow)."""
+    variants = [
+        ("reduced, NCG presolve (default)", cells, [], 1),
+        ("reduced, no presolve", cells, ["transcription.presolve=none"], 1),
+        ("reduced, no presolve, limited-memory Hessian", cells,
+         ["transcription.presolve=none", "solver.ipopt.hessian_approximation=limited-memory"], 1),
+        ("reduced, NCG presolve, 2 threads", cells, [], 2),
+        ("reduced, NCG presolve", shooting_cells, [], 1),
+        ("multiple shooting, no presolve, MUMPS METIS (default)", shooting_cells,
+         ["transcription.method=multiple_shooting", "transcription.presolve=none"], 1),
+        ("multiple shooting, no presolve, MUMPS auto ordering", shooting_cells,
+         ["transcription.method=multiple_shooting", "transcription.presolve=none", "solver.ipopt.mumps_pivot_order=7"],
+         1),
+        ("multiple shooting, no presolve, METIS, 2 threads", shooting_cells,
+         ["transcription.method=multiple_shooting", "transcription.presolve=none"], 2),
+        ("multiple shooting, NCG presolve", shooting_cells, ["transcription.method=multiple_shooting"], 1),
+    ]
+    rows = []
+    for label, m, settings, threads in variants:
+        job = {"kind": "solve", "spec": SPEC, "settings": [*SINGLE, f"discretization.cells={m}", *settings],
+               "method": "direct"}
+        rows.append({"case": f"options, {label}", "cells": m, "threads": threads, **run_job(job, threads)})
+    return rows
+
+
+def peer_cases(grids: list[int], shooting_cells: int) -> list[dict]:
+    """rockit on the identical model; popocp's same transcription where it is affordable, and its default."""
+    rows = []
+    for cells in grids:
+        settings = [*SINGLE, f"discretization.cells={cells}"]
+        rows.append({"case": "peer, rockit MultipleShooting (RK4, exact Hessian)", "cells": cells,
+                     **run_job({"kind": "rockit", "spec": SPEC, "settings": settings})})
+        if cells <= shooting_cells:
+            rows.append({"case": "peer, popocp multiple_shooting, no presolve", "cells": cells,
+                         **run_job({"kind": "solve", "spec": SPEC, "method": "direct",
+                                    "settings": [*settings, "transcription.method=multiple_shooting",
+                                                 "transcription.presolve=none"]})})
+        rows.append({"case": "peer, popocp default (reduced, NCG presolve)", "cells": cells,
+                     **run_job({"kind": "solve", "spec": SPEC, "method": "direct", "settings": settings})})
+    return rows
+
+
+def exponent(rows: list[dict], method: str) -> float | None:
+    """Least-squares slope of log(solve time) against log(cells)."""
+    points = [(r["cells"], r["solve_s"]) for r in rows if r["case"] == f"scaling, {method}" and "solve_s" in r]
+    if len(points) < 2:
+        return None
+    cells, times = np.log(np.array(points)).T
+    return float(np.polyfit(cells, times, 1)[0])
+
+
+def richardson(rows: list[dict]) -> float | None:
+    """Richardson value of the direct J from the three finest scaling grids."""
+    values = [r["J"] for r in rows if r["case"] == "scaling, direct" and "J" in r][-3:]
+    if len(values) < 3 or values[2] == values[1]:
+        return None
+    order = np.log2(abs(values[1] - values[0]) / abs(values[2] - values[1]))
+    return float(values[2] + (values[2] - values[1]) / (2**order - 1))
+
+
+def machine() -> dict:
+    import casadi
+    import scipy
+
+    cpu = "unknown"
+    if Path("/proc/cpuinfo").exists():
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "casadi": casadi.__version__,
+            "numpy": np.__version__, "scipy": scipy.__version__, "platform": platform.platform(),
+            "date": time.strftime("%Y-%m-%d")}
+
+
+def fmt(value, digits: int = 2) -> str:
+    if value is None or (isinstance(value, float) and np.isnan(value)):
+        return "–"
+    return f"{value:.{digits}f}" if isinstance(value, float) else str(value)
+
+
+def write_results(rows: list[dict], info: dict) -> None:
+    reference = richardson(rows)
+    lines = ["# popocp benchmarks", "",
+             f"Machine: {info['cpu']}, {info['cores']} cores; Python {info['python']}, casadi {info['casadi']} "
+             f"(bundled Ipopt + MUMPS), numpy {info['numpy']}, scipy {info['scipy']}; {info['date']}.",
+             "Written by `benchmarks/run.py`. Every job runs in a fresh process; *wall* is that process's whole life "
+             "(start-up, imports, load, build, solve, and for the paper cases writing all files and figures). "
+             "Times are medians over the repeats shown; `OMP_NUM_THREADS=1` unless the threads column says otherwise.",
+             ""]
+    if reference is not None:
+        lines += [f"Richardson-extrapolated J (direct, three finest scaling grids): **{reference:.6f}**.", ""]
+    lines += ["| case | cells | threads | wall [s] | build [s] | solve [s] | iterations | J^ε | J vs Richardson | "
+              "peak memory [MB] | status | repeats |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|"]
+    for r in rows:
+        deviation = (100 * (r["J"] - reference) / reference) if reference and "J" in r else None
+        lines.append(
+            f"| {r['case']} | {r.get('cells', 100)} | {r.get('threads', 1)} | {fmt(r.get('wall_s'))} | "
+            f"{fmt(r.get('build_s'))} | {fmt(r.get('solve_s'))} | {fmt(r.get('iterations'))} | "
+            f"{fmt(r.get('J_eps'), 6)} | {fmt(deviation, 3) + ' %' if deviation is not None else '–'} | "
+            f"{fmt(r.get('peak_memory_mb'), 0)} | {r.get('status', r.get('error', ''))} | {r.get('repeats', 1)} |")
+    for method in ("direct", "indirect"):
+        slope = exponent(rows, method)
+        if slope is not None:
+            lines.append("")
+            lines.append(f"Fitted exponent of solve time against cells, {method}: **{slope:.2f}** (time ∝ M^{slope:.2f}).")
+    for cells in sorted({r["cells"] for r in rows if r["case"].startswith("peer")}):
+        peers = {r["case"]: r for r in rows if r["case"].startswith("peer") and r["cells"] == cells}
+        rockit = peers.get("peer, rockit MultipleShooting (RK4, exact Hessian)")
+        if not rockit or "wall_s" not in rockit or "J_eps" not in rockit:
+            continue
+        lines.append("")
+        lines.append(f"Peer comparison on {cells} cells (same model, intervals, ε, RK4 steps and initial guess u = 0.5):")
+        for name, r in peers.items():
+            if r is rockit or "J_eps" not in r:
+                continue
+            lines.append(f"- {name.removeprefix('peer, ')}: wall {r['wall_s']:.1f} s against rockit's "
+                         f"{rockit['wall_s']:.1f} s, ratio popocp/rockit = **{r['wall_s'] / rockit['wall_s']:.3f}**; "
+                         f"J^ε {r['J_eps']:.6f} against rockit's {rockit['J_eps']:.6f}")
+    (HERE / "RESULTS.md").write_text("\n".join(lines) + "\n")
+    (HERE / "results.json").write_text(json.dumps({"machine": info, "richardson_J": reference, "rows": rows},
+                                                  indent=2) + "\n")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="one repeat, small grids (checks the script)")
+    parser.add_argument("--cases", default="paper,scaling,options,peer")
+    args = parser.parse_args()
+    cases = set(args.cases.split(","))
+    repeats = 1 if args.quick else 3
+    rows: list[dict] = []
+    info = machine()
+    for name, make in (("paper", lambda: paper_cases(repeats)),
+                       ("scaling", lambda: scaling_cases([50, 100] if args.quick else [100, 200, 400, 800, 1600],
+                                                         repeats)),
+                       ("options", lambda: option_cases(50 if args.quick else 100, 20 if args.quick else 30)),
+                       ("peer", lambda: peer_cases([20] if args.quick else [30, 50, 100], 20 if args.quick else 50))):
+        if name in cases:
+            print(f"benchmarks: {name} …", flush=True)
+            rows += make()
+            write_results(rows, info)  # keep what has been measured if a later case is interrupted
+    print((HERE / "RESULTS.md").read_text())
+
+
+if __name__ == "__main__":
+    main()
