@@ -37,7 +37,7 @@ def run_job(job: dict, threads: int = 1, timeout: float = 3600) -> dict:
     clock = time.perf_counter()
     try:
         done = subprocess.run([sys.executable, str(HERE / "worker.py"), json.dumps(job)], cwd=ROOT, env=env,
-                              capture_output=True, text=True, timeout=timeout)
+                              capture_output=True, text=True, timeout=timeout, check=False)
     except subprocess.TimeoutExpired:
         return {"error": f"timeout after {timeout:.0f} s", "wall_s": timeout}
     wall = time.perf_counter() - clock
@@ -163,16 +163,16 @@ def fmt(value, digits: int = 2) -> str:
 def write_results(rows: list[dict], info: dict) -> None:
     reference = richardson(rows)
     lines = ["# popocp benchmarks", "",
-             f"Machine: {info['cpu']}, {info['cores']} cores; Python {info['python']}, casadi {info['casadi']} "
-             f"(bundled Ipopt + MUMPS), numpy {info['numpy']}, scipy {info['scipy']}; {info['date']}.",
-             "Written by `benchmarks/run.py`. Every job runs in a fresh process; *wall* is that process's whole life "
+             (f"Machine: {info['cpu']}, {info['cores']} cores; Python {info['python']}, casadi {info['casadi']} "
+             f"(bundled Ipopt + MUMPS), numpy {info['numpy']}, scipy {info['scipy']}; {info['date']}."),
+             ("Written by `benchmarks/run.py`. Every job runs in a fresh process; *wall* is that process's whole life "
              "(start-up, imports, load, build, solve, and for the paper cases writing all files and figures). "
-             "Times are medians over the repeats shown; `OMP_NUM_THREADS=1` unless the threads column says otherwise.",
+             "Times are medians over the repeats shown; `OMP_NUM_THREADS=1` unless the threads column says otherwise."),
              ""]
     if reference is not None:
         lines += [f"Richardson-extrapolated J (direct, three finest scaling grids): **{reference:.6f}**.", ""]
-    lines += ["| case | cells | threads | wall [s] | build [s] | solve [s] | iterations | J^ε | J vs Richardson | "
-              "peak memory [MB] | status | repeats |",
+    lines += [("| case | cells | threads | wall [s] | build [s] | solve [s] | iterations | J^ε | J vs Richardson | "
+              "peak memory [MB] | status | repeats |"),
               "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|"]
     for r in rows:
         deviation = (100 * (r["J"] - reference) / reference) if reference and "J" in r else None
