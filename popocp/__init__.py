@@ -15,6 +15,7 @@ functional of eq. (3), regularised as eq. (15), is maximised.
 
 __version__ = "0.1.0"
 
+from popocp.agents import AgentSimulation, simulate
 from popocp.compare import Comparison, compare
 from popocp.errors import SpecError
 from popocp.pmp import CheckOptions, CheckReport, check

@@ -82,7 +82,7 @@ def convergence(
             if announce:
                 announce(f"{scheme}, {m} cells")
             variant = problem.with_settings({"discretization.cells": m, "discretization.scheme": scheme})
-            result = solve(variant, guess=guess)
+            result = solve(variant, guess=guess, multistart=guess is None)
             guess = result.controls
             optima[(scheme, m)] = result.controls
             rows.append(ConvergenceRow(scheme, m, result.J, result.J_eps, float("nan"), result.switching_times,

@@ -142,6 +142,25 @@ class Result:
 
         return plots.overview(self)
 
+    def animate(self, interval_ms: int = 80, states=None):
+        """Animate the densities over the interval-boundary times ``t``.
+
+        Parameters
+        ----------
+        interval_ms
+            Delay between frames in milliseconds.
+        states
+            State names or indices to show; default: every state with non-zero density.
+
+        Returns
+        -------
+        matplotlib.animation.FuncAnimation
+            One frame per entry of ``t`` (see :func:`popocp.animation.animate`).
+        """
+        from popocp import animation
+
+        return animation.animate(self, interval_ms=interval_ms, states=states)
+
     def snapshot_indices(self, fractions: tuple[float, ...] = SNAPSHOT_FRACTIONS) -> list[int]:
         """Indices into ``t`` nearest to the given fractions of T (0.6, 1.2, 1.8, 2.4, 3 h for the paper)."""
         return [int(np.argmin(np.abs(self.t - f * self.problem.horizon))) for f in fractions]

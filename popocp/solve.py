@@ -89,6 +89,7 @@ def solve(
     method: str = "direct",
     *,
     guess: np.ndarray | None = None,
+    multistart: bool = True,
     verbose: bool = False,
     announce: Callable[[str], None] | None = None,
 ) -> Result:
@@ -104,6 +105,8 @@ def solve(
         with projected nonlinear conjugate gradient (:mod:`popocp.indirect`).
     guess
         ``(K, C)`` initial controls; replaces the spec's guess and its random starts.
+    multistart
+        Run the spec's random and shifted starts (``multistart`` section); False: one start only.
     verbose
         Print the solver's iterations (Ipopt's log, or one line per NCG iteration).
     announce
@@ -120,6 +123,7 @@ def solve(
     reduced = reduced_problem(problem)
     run_solver, name = _solver(problem, method, verbose)
     guesses = [("given guess", np.asarray(guess, dtype=float))] if guess is not None else starting_guesses(problem)
+    guesses = guesses if multistart else guesses[:1]
     starts: list[Start] = []
     best = None
 
@@ -137,7 +141,7 @@ def solve(
         run(label, start)
     first_best = best[1].controls
     model = problem.model
-    for shift in problem.multistart_shifts:
+    for shift in problem.multistart_shifts if multistart else ():
         run(f"best shifted by {shift:+d} intervals", shifted(first_best, shift, model.control_lower, model.control_upper))
     label, solution, evaluation = best
     J_fine, fine_cells = fine_value(problem, solution.controls)

@@ -36,3 +36,10 @@ def test_the_readme_solve_command_runs(tmp_path, monkeypatch):
                  "--set", "multistart.shifts=[]"])
     assert code == 0
     assert (Path(tmp_path) / "paper" / "summary.json").exists()
+
+
+def test_public_api_names_exist():
+    import popocp
+
+    missing = [name for name in popocp.__all__ if not hasattr(popocp, name)]
+    assert not missing
