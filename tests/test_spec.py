@@ -79,7 +79,7 @@ def test_paper_spec_loads_with_the_papers_values():
     assert (problem.lower, problem.upper, problem.horizon, problem.intervals) == (0.0, 5.0, 3.0, 100)
     assert problem.epsilon == 1e-7
     assert [(c.lower, c.upper, c.guess) for c in problem.controls] == [(0.0, 2.0, 0.5)] * 3
-    assert (problem.cells, problem.scheme, problem.transcription) == (100, "upwind5", "reduced")
+    assert (problem.cells, problem.scheme, problem.transcription) == (200, "upwind5", "reduced")
     assert problem.multistart_shifts == (-3, 3)
     assert problem.source == str(PAPER)
     np.testing.assert_array_equal(problem.default_guess(), np.full((100, 3), 0.5))
@@ -143,10 +143,12 @@ def test_duplicate_key(tmp_path):
 
 def test_duplicate_nested_key(tmp_path):
     path = tmp_path / "dup.yaml"
-    path.write_text(PAPER_TEXT.replace("  cells: 100\n", "  cells: 100\n  cells: 200\n"))
+    text = PAPER_TEXT.replace("  scheme: upwind5\n", "  scheme: upwind5\n  scheme: upwind3\n")
+    assert text != PAPER_TEXT
+    path.write_text(text)
     error = load_error(path)
-    assert error.path == "discretization.cells"
-    assert error.line == line_of(path, "cells: 200")
+    assert error.path == "discretization.scheme"
+    assert error.line == line_of(path, "scheme: upwind3")
 
 
 @pytest.mark.parametrize("text", ["", "# only a comment\n", "[1, 2]\n", "just a string\n"])
@@ -487,10 +489,10 @@ def test_settings_on_a_spec_with_a_date_value(tmp_path):
 
 
 def test_setting_changes_cells():
-    problem = popocp.load(PAPER, ["discretization.cells=200"])
-    assert problem.cells == 200
-    assert problem.data["discretization"]["cells"] == 200
-    assert popocp.load(PAPER).cells == 100
+    problem = popocp.load(PAPER, ["discretization.cells=120"])
+    assert problem.cells == 120
+    assert problem.data["discretization"]["cells"] == 120
+    assert popocp.load(PAPER).cells == 200
 
 
 def test_setting_changes_a_control_bound():
