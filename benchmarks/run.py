@@ -121,6 +121,19 @@ def peer_cases(grids: list[int], shooting_cells: int) -> list[dict]:
     return rows
 
 
+def profile_cases(cells: list[int]) -> list[dict]:
+    """Breakdown of one direct solve (NCG presolve, then Ipopt) by where the time goes."""
+    return [{"case": "profile, direct", "cells": m,
+             **run_job({"kind": "profile", "spec": SPEC, "settings": [*SINGLE, f"discretization.cells={m}"]})}
+            for m in cells]
+
+
+def montecarlo_cases(robots: int, repeats: int) -> list[dict]:
+    """10^6 robots × 100 intervals under the direct optimum (the time is the simulation's alone)."""
+    job = {"kind": "montecarlo", "spec": SPEC, "settings": SINGLE, "robots": robots, "seed": 1}
+    return [{"case": f"Monte Carlo, {robots:,} robots", **repeated(job, repeats)}]
+
+
 def exponent(rows: list[dict], method: str) -> float | None:
     """Least-squares slope of log(solve time) against log(cells)."""
     points = [(r["cells"], r["solve_s"]) for r in rows if r["case"] == f"scaling, {method}" and "solve_s" in r]
@@ -137,6 +150,60 @@ def richardson(rows: list[dict]) -> float | None:
         return None
     order = np.log2(abs(values[1] - values[0]) / abs(values[2] - values[1]))
     return float(values[2] + (values[2] - values[1]) / (2**order - 1))
+
+
+def targets(rows: list[dict], reference: float | None) -> list[str]:
+    """The speed issue's targets against the measured rows, saying by how much a missed one is missed."""
+    by_case = {r["case"]: r for r in rows}
+    out = ["", "## Targets", ""]
+    direct = by_case.get("paper, direct, single start")
+    if direct and "wall_s" in direct:
+        verdict = "met" if direct["wall_s"] <= 5 else f"missed by {direct['wall_s'] - 5:.1f} s ({direct['wall_s'] / 5:.2f}×)"
+        out.append(f"- Paper's problem, direct, end-to-end ≤ 5 s: {direct['wall_s']:.2f} s on {direct['cells']} cells "
+                   f"(solve {direct['solve_s']:.2f} s): **{verdict}**; stretch ≤ 2 s: "
+                   f"{'met' if direct['wall_s'] <= 2 else 'missed'}.")
+    profile = next((r for r in rows if r["case"] == "profile, direct" and "ipopt_s" in r), None)
+    if profile:
+        total = profile["presolve_s"] + profile["ipopt_s"]
+        out.append(f"  What limits it (profile on {profile['cells']} cells): the exact dense Hessian of the reduced "
+                   f"problem, {profile['nlp_hess_l_s']:.2f} s of {total:.2f} s "
+                   f"({100 * profile['nlp_hess_l_s'] / total:.0f}%, {profile['hessian_calls']} evaluations); "
+                   f"Ipopt's own work (KKT solves) is {profile['ipopt_internal_s']:.2f} s."
+                   + (f" Start-up, imports, J_fine and writing the files and figures add "
+                      f"{direct['wall_s'] - direct['solve_s']:.1f} s to the end-to-end time." if direct else ""))
+    indirect = by_case.get("paper, indirect, single start")
+    if indirect and "wall_s" in indirect:
+        out.append(f"- Paper's problem, indirect ≤ 1 s: solve {indirect['solve_s']:.2f} s "
+                   f"(**{'met' if indirect['solve_s'] <= 1 else 'missed'}** for the solve); end-to-end "
+                   f"{indirect['wall_s']:.2f} s (**{'met' if indirect['wall_s'] <= 1 else 'missed'}** end-to-end: "
+                   f"start-up, imports, J_fine on the 16× grid and the figures).")
+    peers = [r for r in rows if r["case"].startswith("peer")]
+    if peers:
+        largest = max(r["cells"] for r in peers)
+        rockit = next((r for r in peers if "rockit" in r["case"] and r["cells"] == largest and "wall_s" in r), None)
+        ours = next((r for r in peers if "default" in r["case"] and r["cells"] == largest and "wall_s" in r), None)
+        if rockit and ours:
+            speedup = rockit["wall_s"] / ours["wall_s"]
+            out.append(f"- ≥ 5× faster than rockit on the identical model ({largest} cells): {speedup:.0f}× "
+                       f"(**{'met' if speedup >= 5 else 'missed'}**). J^ε: popocp {ours['J_eps']:.6f}, rockit "
+                       f"{rockit['J_eps']:.6f}"
+                       + (" (the same)." if abs(ours["J_eps"] - rockit["J_eps"]) < 1e-6 * abs(rockit["J_eps"]) else
+                          " – different local optima of the same discretised problem: from u = 0.5 rockit's Ipopt "
+                          "stops at the optimum popocp's indirect method also finds, popocp's NCG presolve plus "
+                          "Ipopt reaches the better one. With the identical transcription (popocp "
+                          "multiple_shooting, no presolve) both reach the same J^ε on 30 cells, and there popocp "
+                          "is not faster than rockit: the speed comes from the reduced formulation."))
+    biggest = next((r for r in rows if r["case"] == "scaling, direct" and r.get("cells") == 1600), None)
+    if biggest:
+        memory = biggest.get("peak_memory_mb", float("nan"))
+        out.append(f"- M = 1600, direct: {'finished' if 'solve_s' in biggest else 'did not finish'} in "
+                   f"{biggest.get('wall_s', float('nan')):.0f} s, peak memory {memory:.0f} MB "
+                   f"(**{'met' if 'solve_s' in biggest and memory < 4096 else 'missed'}**, limit 4 GB).")
+    if reference is not None and direct and "J" in direct:
+        deviation = 100 * abs(direct["J"] - reference) / reference
+        out.append(f"- J within 0.1% of the Richardson value: {deviation:.3f}% on {direct['cells']} cells "
+                   f"(**{'met' if deviation <= 0.1 else 'missed'}**).")
+    return out
 
 
 def machine() -> dict:
@@ -177,10 +244,23 @@ def write_results(rows: list[dict], info: dict) -> None:
     for r in rows:
         deviation = (100 * (r["J"] - reference) / reference) if reference and "J" in r else None
         lines.append(
-            f"| {r['case']} | {r.get('cells', 100)} | {r.get('threads', 1)} | {fmt(r.get('wall_s'))} | "
+            f"| {r['case']} | {r.get('cells', '–')} | {r.get('threads', 1)} | {fmt(r.get('wall_s'))} | "
             f"{fmt(r.get('build_s'))} | {fmt(r.get('solve_s'))} | {fmt(r.get('iterations'))} | "
             f"{fmt(r.get('J_eps'), 6)} | {fmt(deviation, 3) + ' %' if deviation is not None else '–'} | "
             f"{fmt(r.get('peak_memory_mb'), 0)} | {r.get('status', r.get('error', ''))} | {r.get('repeats', 1)} |")
+    profiles = [r for r in rows if r["case"] == "profile, direct" and "ipopt_s" in r]
+    if profiles:
+        lines += ["", "Where the time of a direct solve goes (one run each; Ipopt's callbacks are popocp's numpy code):",
+                  "", ("| cells | NCG presolve [s] | Ipopt [s] | of which Hessian [s] | gradient [s] | objective [s] | "
+                  "Ipopt itself (KKT, line search) [s] | iterations | Hessian calls |"), "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        for r in profiles:
+            lines.append(f"| {r['cells']} | {r['presolve_s']:.2f} | {r['ipopt_s']:.2f} | {r['nlp_hess_l_s']:.2f} | "
+                         f"{r['nlp_grad_f_s']:.2f} | {r['nlp_f_s']:.2f} | {r['ipopt_internal_s']:.2f} | "
+                         f"{r['iterations']} | {r['hessian_calls']} |")
+    for r in (r for r in rows if r["case"].startswith("Monte Carlo") and "J_mc" in r):
+        lines += ["", (f"{r['case']}: simulation {r['solve_s']:.2f} s (median of {r['repeats']}); empirical J "
+                      f"{r['J_mc']:.6f}, 99% interval [{r['ci99'][0]:.6f}, {r['ci99'][1]:.6f}], PDE J_fine "
+                      f"{r['J_fine']:.6f} ({'inside' if r['J_fine_in_ci99'] else 'OUTSIDE'}); {r['lost_robots']} lost.")]
     for method in ("direct", "indirect"):
         slope = exponent(rows, method)
         if slope is not None:
@@ -199,6 +279,7 @@ def write_results(rows: list[dict], info: dict) -> None:
             lines.append(f"- {name.removeprefix('peer, ')}: wall {r['wall_s']:.1f} s against rockit's "
                          f"{rockit['wall_s']:.1f} s, ratio popocp/rockit = **{r['wall_s'] / rockit['wall_s']:.3f}**; "
                          f"J^ε {r['J_eps']:.6f} against rockit's {rockit['J_eps']:.6f}")
+    lines += targets(rows, reference)
     (HERE / "RESULTS.md").write_text("\n".join(lines) + "\n")
     (HERE / "results.json").write_text(json.dumps({"machine": info, "richardson_J": reference, "rows": rows},
                                                   indent=2) + "\n")
@@ -207,13 +288,24 @@ def write_results(rows: list[dict], info: dict) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="one repeat, small grids (checks the script)")
-    parser.add_argument("--cases", default="paper,scaling,options,peer")
+    parser.add_argument("--report", action="store_true", help="only rewrite RESULTS.md from results.json")
+    parser.add_argument("--cases", default="profile,Monte Carlo,paper,scaling,options,peer",
+                        help="comma-separated case groups (default: all)")
     args = parser.parse_args()
+    if args.report:
+        stored = json.loads((HERE / "results.json").read_text())
+        write_results(stored["rows"], stored["machine"])
+        return
     cases = set(args.cases.split(","))
     repeats = 1 if args.quick else 3
     rows: list[dict] = []
     info = machine()
-    for name, make in (("paper", lambda: paper_cases(repeats)),
+    previous = HERE / "results.json"
+    if previous.exists():  # keep the rows of the case groups not rerun now
+        rows = [r for r in json.loads(previous.read_text())["rows"] if r["case"].split(",")[0] not in cases]
+    for name, make in (("profile", lambda: profile_cases([100, 400])),
+                       ("Monte Carlo", lambda: montecarlo_cases(10**4 if args.quick else 10**6, repeats)),
+                       ("paper", lambda: paper_cases(repeats)),
                        ("scaling", lambda: scaling_cases([50, 100] if args.quick else [100, 200, 400, 800, 1600],
                                                          repeats)),
                        ("options", lambda: option_cases(50 if args.quick else 100, 20 if args.quick else 30)),

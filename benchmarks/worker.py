@@ -20,7 +20,19 @@ def main() -> None:
     clock = time.perf_counter()
     problem = popocp.load(job["spec"], job.get("settings", []))
     out["load_s"] = time.perf_counter() - clock
-    if job["kind"] == "rockit":
+    out["cells"] = problem.cells
+    if job["kind"] == "profile":
+        out.update(profile(problem))
+    elif job["kind"] == "montecarlo":
+        result = popocp.solve(problem, job.get("method", "direct"))
+        clock = time.perf_counter()
+        run = popocp.simulate(result, robots=job["robots"], seed=job.get("seed", 0))
+        out["solve_s"] = time.perf_counter() - clock  # the simulation itself
+        summary = run.summary()
+        out.update({key: summary[key] for key in ("robots", "J_mc", "ci95", "ci99", "J_fine", "J_fine_in_ci99",
+                                                  "lost_robots")})
+        out["J_eps"] = result.J_eps
+    elif job["kind"] == "rockit":
         from rockit_peer import solve_with_rockit
 
         out.update(solve_with_rockit(problem, job.get("ipopt")))
@@ -42,6 +54,26 @@ def main() -> None:
                     "starts": len(result.starts)})
     out["peak_memory_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(json.dumps(out))
+
+
+def profile(problem) -> dict:
+    """Where the time of one direct solve goes: NCG presolve, Ipopt's callbacks, and Ipopt itself (KKT)."""
+    from popocp.direct import ReducedSpace
+    from popocp.indirect import NCGOptions, projected_ncg
+    from popocp.solve import reduced_problem
+
+    reduced = reduced_problem(problem)
+    clock = time.perf_counter()
+    guess = projected_ncg(reduced, problem.default_guess(), NCGOptions(**problem.ncg_options))
+    presolve = time.perf_counter() - clock
+    clock = time.perf_counter()
+    solution = ReducedSpace().solve(reduced, guess.controls, problem.ipopt_options, False)
+    ipopt = time.perf_counter() - clock
+    stats = solution.stats
+    callbacks = {name: stats.get(f"t_wall_{name}", 0.0) for name in ("nlp_f", "nlp_grad_f", "nlp_hess_l")}
+    return {"presolve_s": presolve, "ipopt_s": ipopt, **{f"{k}_s": v for k, v in callbacks.items()},
+            "ipopt_internal_s": ipopt - sum(callbacks.values()), "iterations": solution.iterations,
+            "hessian_calls": stats.get("n_call_nlp_hess_l"), "gradient_calls": stats.get("n_call_nlp_grad_f")}
 
 
 if __name__ == "__main__":
