@@ -200,6 +200,9 @@ class CheckReport:
         edges = np.linspace(0, self.problem.horizon, self.problem.intervals + 1)
         for i, (ax, c) in enumerate(zip(np.atleast_1d(axes), self.controls_checked)):
             ax.stairs(self.controls[:, i], edges, baseline=None, color=f"C{i}", label=c.name)
+            bounds = self.problem.controls[i]
+            margin = 0.1 * (bounds.upper - bounds.lower)
+            ax.set_ylim(bounds.lower - margin, bounds.upper + margin)
             ax.set_ylabel(c.name)
             twin = ax.twinx()
             twin.plot(self.t, self.switching_functions[i], color="k", lw=0.9, label=f"I_{c.name}")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -76,7 +75,6 @@ class Result:
     starts: tuple[Start, ...] = ()
     winner: str = ""
     cost_history: np.ndarray | None = field(default=None, repr=False)
-    extra: Mapping[str, Any] = field(default_factory=dict)
 
     @property
     def switching_times(self) -> dict[str, list[float]]:
@@ -99,7 +97,7 @@ class Result:
             "iterations": self.iterations,
             "wall_time_s": self.wall_time_s,
             "switching_times": self.switching_times,
-            "grid": {"cells": int(self.x.size), "scheme": self.extra.get("scheme", self.problem.scheme),
+            "grid": {"cells": int(self.x.size), "scheme": self.problem.scheme,
                      "fine_cells": self.fine_cells, "rk4_steps_per_interval": self.steps_per_interval},
             "method": self.method,
             "transcription": self.transcription,
@@ -111,7 +109,6 @@ class Result:
             "spec": self.problem.source,
             "spec_sha256": self.problem.sha256,
             "popocp_version": __version__,
-            **{k: v for k, v in self.extra.items() if k != "scheme"},
         }
 
     def save(self, directory: str | Path, figures: bool = True) -> Path:

@@ -1,4 +1,4 @@
-"""What every direct transcription returns, and the Ipopt options they share."""
+"""The protocol of direct transcriptions, and the Ipopt options they share."""
 
 from __future__ import annotations
 
