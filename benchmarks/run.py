@@ -24,6 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
+from popocp.convergence import observed_order, richardson
+from popocp.io import write_atomic, write_json
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 SPEC = "problems/milutinovic_lima_2006.yaml"
@@ -143,13 +146,12 @@ def exponent(rows: list[dict], method: str) -> float | None:
     return float(np.polyfit(cells, times, 1)[0])
 
 
-def richardson(rows: list[dict]) -> float | None:
-    """Richardson value of the direct J from the three finest scaling grids."""
+def richardson_value(rows: list[dict]) -> float | None:
+    """Richardson value of the direct J from the three finest scaling grids (popocp.convergence's formulas)."""
     values = [r["J"] for r in rows if r["case"] == "scaling, direct" and "J" in r][-3:]
-    if len(values) < 3 or values[2] == values[1]:
+    if len(values) < 3:
         return None
-    order = np.log2(abs(values[1] - values[0]) / abs(values[2] - values[1]))
-    return float(values[2] + (values[2] - values[1]) / (2**order - 1))
+    return richardson(values, observed_order(values)[-1])
 
 
 def targets(rows: list[dict], reference: float | None) -> list[str]:
@@ -229,7 +231,7 @@ def fmt(value, digits: int = 2) -> str:
 
 
 def write_results(rows: list[dict], info: dict) -> None:
-    reference = richardson(rows)
+    reference = richardson_value(rows)
     lines = ["# popocp benchmarks", "",
              (f"Machine: {info['cpu']}, {info['cores']} cores; Python {info['python']}, casadi {info['casadi']} "
              f"(bundled Ipopt + MUMPS), numpy {info['numpy']}, scipy {info['scipy']}; {info['date']}."),
@@ -281,9 +283,8 @@ def write_results(rows: list[dict], info: dict) -> None:
                          f"{rockit['wall_s']:.1f} s, ratio popocp/rockit = **{r['wall_s'] / rockit['wall_s']:.3f}**; "
                          f"J^ε {r['J_eps']:.6f} against rockit's {rockit['J_eps']:.6f}")
     lines += targets(rows, reference)
-    (HERE / "RESULTS.md").write_text("\n".join(lines) + "\n")
-    (HERE / "results.json").write_text(json.dumps({"machine": info, "richardson_J": reference, "rows": rows},
-                                                  indent=2) + "\n")
+    write_atomic(HERE / "RESULTS.md", "\n".join(lines) + "\n")
+    write_json(HERE / "results.json", {"machine": info, "richardson_J": reference, "rows": rows})
 
 
 def main() -> None:

@@ -22,10 +22,10 @@ contribute 0), with normal-approximation confidence intervals.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from statistics import NormalDist
 from typing import Any
 
 import numpy as np
-from scipy import stats
 
 from popocp.discretize.grid import Grid
 from popocp.result import SNAPSHOT_FRACTIONS, Result
@@ -67,15 +67,15 @@ class AgentSimulation:
     final_states: np.ndarray = field(repr=False, default=None)
     final_positions: np.ndarray = field(repr=False, default=None)
 
-    def interval(self, level: float = 0.95) -> tuple[float, float]:
+    def confidence_interval(self, level: float = 0.95) -> tuple[float, float]:
         """Confidence interval of the empirical J at ``level``."""
-        z = stats.norm.ppf(0.5 + level / 2)
+        z = NormalDist().inv_cdf(0.5 + level / 2)
         return self.J_mc - z * self.standard_error, self.J_mc + z * self.standard_error
 
     def summary(self) -> dict[str, Any]:
         """The content of ``simulate.json``."""
-        low95, high95 = self.interval(0.95)
-        low99, high99 = self.interval(0.99)
+        low95, high95 = self.confidence_interval(0.95)
+        low99, high99 = self.confidence_interval(0.99)
         return {
             "robots": self.robots, "seed": self.seed, "exact": self.exact, "dt": self.dt,
             "J_mc": self.J_mc, "standard_error": self.standard_error,
@@ -90,8 +90,8 @@ class AgentSimulation:
 
     def text(self) -> str:
         """A readable summary."""
-        low, high = self.interval(0.95)
-        low99, high99 = self.interval(0.99)
+        low, high = self.confidence_interval(0.95)
+        low99, high99 = self.confidence_interval(0.99)
         lines = [
             f"robots       {self.robots:,} (seed {self.seed}, {'exact' if self.exact else f'RK4 dt = {self.dt}'})",
             (f"J (robots)   {self.J_mc:.6f} ± {1.96 * self.standard_error:.6f}  (95%: [{low:.6f}, {high:.6f}], "

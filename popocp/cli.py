@@ -7,6 +7,7 @@ written and ``status`` says why), 2 bad input (one line on stderr).
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import sys
 import warnings
@@ -77,6 +78,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SpecError as error:
         print(f"popocp: error: {error}", file=sys.stderr)
         return 2
+    except OSError as error:  # e.g. -o names an existing file or an unwritable place
+        print(f"popocp: error: {error.filename or ''}: {error.strerror or error}", file=sys.stderr)
+        return 2
 
 
 def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
@@ -96,7 +100,8 @@ def _solve(args) -> int:
     problem = _load(args)
     guess = None
     if args.guess is not None:
-        guess = read_controls_csv(args.guess, problem.control_names, problem.horizon, problem.intervals)
+        guess = read_controls_csv(args.guess, problem.control_names, problem.horizon, problem.intervals,
+                                  (problem.model.control_lower, problem.model.control_upper))
     result = solve(problem, args.method, guess=guess, verbose=not args.quiet,
                    announce=lambda message: print(f"popocp: {message}", flush=True))
     directory = result.save(args.output or Path("runs") / problem.name, figures=not args.no_figures)
@@ -150,12 +155,19 @@ def _controlled_source(args, command: str):
         if args.controls is not None:
             raise SpecError("--controls is for a spec, not a result directory", source=str(args.source))
         problem, controls, multipliers, source = load_result_dir(args.source)
-        problem = problem.with_settings(args.settings) if args.settings else problem
+        if args.settings:
+            changed = problem.with_settings(args.settings)
+            if (changed.intervals, changed.horizon, changed.control_names) != \
+                    (problem.intervals, problem.horizon, problem.control_names):
+                raise SpecError("--set may not change intervals, horizon or controls of a result's controls",
+                                source=str(args.source))
+            problem = changed
         return problem, controls, multipliers, source, args.output or args.source
     if args.controls is None:
         raise SpecError("give a result directory, or a spec with --controls FILE.csv", source=str(args.source))
     problem = load(args.source, args.settings)
-    controls = read_controls_csv(args.controls, problem.control_names, problem.horizon, problem.intervals)
+    controls = read_controls_csv(args.controls, problem.control_names, problem.horizon, problem.intervals,
+                                 (problem.model.control_lower, problem.model.control_upper))
     return problem, controls, None, "", args.output or Path("runs") / f"{problem.name}-{command}"
 
 
@@ -198,13 +210,17 @@ def _simulate(args) -> int:
 
 def _convergence(args) -> int:
     from popocp.convergence import DEFAULT_CELLS, convergence, format_table
+    from popocp.discretize.schemes import SCHEMES
     from popocp.io import write_atomic, write_json
 
     problem = _load(args)
     cells = args.cells or list(DEFAULT_CELLS)
-    if any(c < 1 for c in cells) or sorted(cells) != cells:
-        raise SpecError("--cells must be positive and increasing", source="command line")
-    schemes = args.schemes or ["upwind1", "upwind3", "upwind5"]
+    if any(c < 1 for c in cells) or any(b <= a for a, b in itertools.pairwise(cells)):
+        raise SpecError("--cells must be positive and strictly increasing", source="command line")
+    schemes = args.schemes or list(SCHEMES)
+    unknown = [s for s in schemes if s not in SCHEMES]
+    if unknown:
+        raise SpecError(f"unknown scheme {unknown[0]!r} (allowed: {', '.join(SCHEMES)})", source="--schemes")
     rows = convergence(problem, cells, schemes, announce=lambda m: print(f"popocp: {m}", flush=True))
     table = format_table(rows)
     print(table)

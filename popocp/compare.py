@@ -30,7 +30,7 @@ class Comparison:
     @property
     def relative_difference(self) -> float:
         """``(J^ε_indirect − J^ε_direct) / |J^ε_direct|``."""
-        return (self.indirect.J_eps - self.direct.J_eps) / abs(self.direct.J_eps)
+        return (self.indirect.J_eps - self.direct.J_eps) / max(abs(self.direct.J_eps), 1e-300)
 
     @property
     def same_optimum(self) -> bool:

@@ -72,10 +72,11 @@ def convergence(
         Scheme names.
     reference_controls
         A fixed control also evaluated on every grid (default: the optimum of
-        the first scheme on the finest grid), isolating discretisation error.
+        the last scheme on the finest grid), isolating discretisation error.
     """
     rows: list[ConvergenceRow] = []
     optima: dict[tuple[str, int], np.ndarray] = {}
+    variants: dict[tuple[str, int], Problem] = {}
     for scheme in schemes:
         guess = None
         for m in cells:
@@ -85,6 +86,7 @@ def convergence(
             result = solve(variant, guess=guess, multistart=guess is None)
             guess = result.controls
             optima[(scheme, m)] = result.controls
+            variants[(scheme, m)] = variant
             rows.append(ConvergenceRow(scheme, m, result.J, result.J_eps, float("nan"), result.switching_times,
                                        result.iterations, result.wall_time_s, result.status))
     if reference_controls is None:
@@ -92,11 +94,7 @@ def convergence(
     finished = []
     for scheme in schemes:
         mine = [r for r in rows if r.scheme == scheme]
-        reference = [
-            evaluate(reduced_problem(problem.with_settings({"discretization.scheme": scheme}), cells=r.cells),
-                     reference_controls).J
-            for r in mine
-        ]
+        reference = [evaluate(reduced_problem(variants[(scheme, r.cells)]), reference_controls).J for r in mine]
         orders = observed_order([r.J for r in mine])
         reference_orders = observed_order(reference)
         for row, ref, p, q in zip(mine, reference, orders, reference_orders):

@@ -118,7 +118,7 @@ def projected_ncg(
             accepted = _line_search(reduced, evaluate, u, value, g, direction, lower, upper,
                                     width / max(np.max(np.abs(direction)), 1e-300))
         if accepted is None:
-            status, success, iteration = "line search failed (no ascent along the projected gradient)", True, iteration - 1
+            status, success, iteration = "line search failed (no ascent along the projected gradient)", False, iteration - 1
             break
         step, u_new, (J_new, value_new, g_new) = accepted
         change = value_new - value

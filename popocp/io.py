@@ -136,6 +136,9 @@ def write_atomic(path: Path, data: bytes | str) -> None:
             handle.write(payload)
             handle.flush()
             os.fsync(handle.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file the usual mode
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -174,11 +177,13 @@ def write_controls_csv(path: Path, names: tuple[str, ...], horizon: float, contr
     write_atomic(path, "\n".join(rows) + "\n")
 
 
-def read_controls_csv(path: Path, names: tuple[str, ...], horizon: float, intervals: int) -> np.ndarray:
+def read_controls_csv(path: Path, names: tuple[str, ...], horizon: float, intervals: int,
+                      bounds: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Read a controls CSV written by :func:`write_controls_csv` (or by hand).
 
     The header must be ``t_start,t_end`` followed by the spec's control names
     (any order). Rows must tile ``[0, horizon]`` into the spec's intervals.
+    With ``bounds = (lower, upper)`` every value must lie inside them.
 
     Raises
     ------
@@ -214,4 +219,10 @@ def read_controls_csv(path: Path, names: tuple[str, ...], horizon: float, interv
         out[k] = [values[c] for c in columns]
     if not np.all(np.isfinite(out)):
         raise SpecError("controls must be finite", source=source)
+    if bounds is not None:
+        outside = (out < bounds[0]) | (out > bounds[1])
+        if np.any(outside):
+            k, c = np.argwhere(outside)[0]
+            raise SpecError(f"{names[c]} = {out[k, c]:g} is outside its bounds [{bounds[0][c]:g}, {bounds[1][c]:g}]",
+                            source=source, line=int(k) + 2)
     return out

@@ -268,7 +268,7 @@ def check(
     boundaries_costates = costates[::n]
     average = -sampled.switching_integrals(controls, boundaries_states, boundaries_costates) / sampled.interval
     checks = tuple(
-        _check_control(control, i, controls[:, i], average[:, i], switching[i], problem, options, n)
+        _check_control(control, controls[:, i], average[:, i], switching[i], problem, options, n)
         for i, control in enumerate(problem.controls)
     )
     hamiltonian = _hamiltonian(sampled, controls, states, costates)
@@ -276,7 +276,10 @@ def check(
     difference = None
     if multipliers is not None and multipliers_source == "ipopt":
         adjoint = coarse.adjoint(controls)[1:]
-        difference = float(np.linalg.norm(multipliers + adjoint) / np.linalg.norm(adjoint))
+        if multipliers.shape == adjoint.shape:  # else the spec's grid was changed after the solve
+            difference = float(np.linalg.norm(multipliers + adjoint) / np.linalg.norm(adjoint))
+        else:
+            multipliers_source = "ipopt (from another grid: not compared)"
     return CheckReport(
         problem=problem,
         cells=sampled.discretization.grid.cells,
@@ -305,7 +308,7 @@ def _hamiltonian(reduced: ReducedProblem, controls: np.ndarray, states: np.ndarr
     return np.concatenate(values)
 
 
-def _check_control(control, index, values, average, samples, problem, options, n) -> ControlCheck:
+def _check_control(control, values, average, samples, problem, options, n) -> ControlCheck:
     width = control.upper - control.lower
     scale = max(float(np.max(np.abs(average))), 1e-300)
     tol = options.rtol * scale
@@ -382,9 +385,12 @@ def load_result_dir(directory: str | Path) -> tuple[Problem, np.ndarray, np.ndar
             raise SpecError(f"not a result directory (no {name})", source=str(directory))
     problem = load(directory / "spec.yaml")
     controls = read_controls_csv(directory / "controls.csv", problem.control_names, problem.horizon, problem.intervals)
-    summary = json.loads((directory / "summary.json").read_text())
-    multipliers = None
-    if (directory / "density.npz").exists():
-        with np.load(directory / "density.npz") as data:
-            multipliers = data.get("multipliers")
+    try:
+        summary = json.loads((directory / "summary.json").read_text())
+        multipliers = None
+        if (directory / "density.npz").exists():
+            with np.load(directory / "density.npz") as data:
+                multipliers = data.get("multipliers")
+    except (ValueError, OSError) as error:  # corrupt JSON or npz
+        raise SpecError(f"unreadable result file: {str(error).splitlines()[0]}", source=str(directory)) from None
     return problem, controls, multipliers, summary.get("multipliers_source", "")

@@ -31,13 +31,13 @@ class Evaluation:
     min_density: float
 
 
-def reduced_problem(problem: Problem, cells: int | None = None, courant: float | None = None) -> ReducedProblem:
+def reduced_problem(problem: Problem, cells: int | None = None) -> ReducedProblem:
     """The discretised problem on the spec's grid (or on ``cells`` cells)."""
     disc = problem.discretize(cells=cells)
     if problem.steps_per_interval is not None and cells is None:
         steps = problem.steps_per_interval
     else:
-        steps = disc.rk4_steps(problem.interval) if courant is None else disc.rk4_steps(problem.interval, courant)
+        steps = disc.rk4_steps(problem.interval)
     return ReducedProblem(disc, problem.intervals, problem.horizon, problem.epsilon, steps)
 
 

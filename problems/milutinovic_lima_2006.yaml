@@ -3,7 +3,7 @@
 # Three behaviours (move left, move right, stop) on X = [0, 5]; maximise the
 # mass of stopped robots weighted by w3 at T = 3 h, eq. (15) with ε = 1e-7.
 # The weight w3 is the *normalised* Gaussian exp(-(x-1.75)²/0.01)/sqrt(0.01π):
-# with it the optimum is J ≈ 1.394, matching the paper's reported 1.3920. The
+# with it the optimum is J ≈ 1.39-1.40, matching the paper's reported 1.3920. The
 # constant printed in eq. (9), 1/sqrt(0.01), is in milutinovic_lima_2006_printed.yaml.
 name: milutinovic_lima_2006
 description: Paper's problem with the normalised weight w3 (matches the reported J = 1.3920).

@@ -22,7 +22,7 @@ def paper_optimum():
 
 def test_empirical_J_covers_the_fine_pde_value(paper_optimum):
     run = simulate(paper_optimum, robots=20_000, seed=3)
-    low, high = run.interval(0.95)
+    low, high = run.confidence_interval(0.95)
     assert low <= run.J_fine <= high
     assert run.lost == 0
     assert run.summary()["J_fine_in_ci95"]

@@ -135,7 +135,7 @@ def test_guess_csv_with_wrong_row_count(tmp_path, capsys):
 def test_convergence_bad_cells(capsys):
     code, out, err = run(capsys, ["convergence", PAPER, "--cells", "100", "50"])
     assert code == 2 and out == ""
-    assert_one_error_line(err, "--cells must be positive and increasing")
+    assert_one_error_line(err, "--cells must be positive and strictly increasing")
 
 
 def test_mass_warning_is_one_line_before_the_error(tmp_path, capsys):
@@ -162,3 +162,48 @@ def test_subprocess_exit_code_and_single_stderr_line(tmp_path):
     assert proc.returncode == 2
     assert proc.stdout == ""
     assert_one_error_line(proc.stderr, f"{bad}:", "invalid YAML")
+
+
+COARSE = ["--set", "discretization.cells=20", "--set", "multistart.shifts=[]"]
+
+
+def test_convergence_repeated_cells_and_unknown_scheme_fail_before_solving(capsys):
+    code, _, err = run(capsys, ["convergence", str(PAPER), "--cells", "50", "50"])
+    assert code == 2
+    assert_one_error_line(err, "strictly increasing")
+    code, _, err = run(capsys, ["convergence", str(PAPER), "--cells", "20", "--schemes", "upwind5", "bogus"])
+    assert code == 2
+    assert_one_error_line(err, "unknown scheme 'bogus'", "upwind5")
+
+
+def test_an_ipopt_option_ipopt_rejects_is_one_line(tmp_path, capsys):
+    code, _, err = run(capsys, ["solve", str(PAPER), "--quiet", "-o", str(tmp_path / "r"), *COARSE,
+                                "--set", "solver.ipopt.bogus_option=1"])
+    assert code == 2
+    assert_one_error_line(err, "solver.ipopt", "Ipopt rejected")
+
+
+def test_output_onto_an_existing_file_is_one_line(tmp_path, capsys):
+    target = tmp_path / "a_file"
+    target.write_text("x")
+    code, _, err = run(capsys, ["solve", str(PAPER), "--quiet", "--no-figures", "-o", str(target), *COARSE])
+    assert code == 2
+    assert_one_error_line(err, str(target))
+
+
+def test_result_directory_settings_may_not_change_the_control_grid(tmp_path, capsys):
+    out = tmp_path / "r"
+    assert run(capsys, ["solve", str(PAPER), "--quiet", "--no-figures", "-o", str(out), *COARSE])[0] == 0
+    code, _, err = run(capsys, ["check", str(out), "--set", "intervals=5"])
+    assert code == 2
+    assert_one_error_line(err, "may not change intervals")
+
+
+def test_controls_outside_their_bounds_are_refused_with_the_line(tmp_path, capsys):
+    controls = np.full((100, 3), 0.5)
+    controls[4, 0] = -5.0
+    csv = tmp_path / "bad.csv"
+    write_controls_csv(csv, ("u1", "u2", "u3"), 3.0, controls)
+    code, _, err = run(capsys, ["simulate", str(PAPER), "--controls", str(csv), "--robots", "10"])
+    assert code == 2
+    assert_one_error_line(err, f"{csv}:6", "u1 = -5 is outside its bounds [0, 2]")

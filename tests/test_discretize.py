@@ -94,3 +94,16 @@ def test_transport_matrices_conserve_mass_in_the_interior():
         velocity = np.sin(np.linspace(0, 6, 51))
         matrix = transport_matrix(velocity, 0.1, scheme).toarray()
         np.testing.assert_allclose(matrix[:, 3:-3].sum(axis=0), 0.0, atol=1e-12)
+
+
+def test_inflow_boundary_faces_carry_no_flux():
+    """Zero inflow (eq. (13)): only outflow through a boundary removes mass; nothing ever enters."""
+    from popocp.discretize.schemes import transport_matrix
+
+    for scheme in SCHEMES.values():
+        for sign in (1.0, -1.0):
+            matrix = transport_matrix(np.full(21, sign), 0.1, scheme).toarray()
+            column_sums = matrix.sum(axis=0)  # d(mass)/dt per unit density in each cell
+            assert np.all(column_sums <= 1e-12), (scheme.name, sign, column_sums)
+            inflow_side = column_sums[:3] if sign > 0 else column_sums[-3:]
+            np.testing.assert_allclose(inflow_side, 0.0, atol=1e-12)

@@ -8,6 +8,7 @@ from typing import Any, Protocol
 import casadi as ca
 import numpy as np
 
+from popocp.errors import SpecError
 from popocp.reduced import ReducedProblem
 from popocp.solution import Solution
 
@@ -31,6 +32,16 @@ def ipopt_options(user: Mapping[str, Any], verbose: bool) -> dict[str, Any]:
     """nlpsol options: defaults, then the user's Ipopt options (they win)."""
     options = {**IPOPT_DEFAULTS, "print_level": 5 if verbose else 0, "sb": "yes", **user}
     return {"print_time": False, **{f"ipopt.{k}": v for k, v in options.items()}}
+
+
+def make_solver(name: str, nlp: dict, options: dict) -> ca.Function:
+    """``casadi.nlpsol(name, "ipopt", nlp, options)``; an option Ipopt rejects becomes a :class:`SpecError`."""
+    try:
+        return ca.nlpsol(name, "ipopt", nlp, options)
+    except RuntimeError as error:
+        reason = next((line.strip() for line in str(error).splitlines() if "option" in line.lower()),
+                      str(error).strip().splitlines()[-1])
+        raise SpecError(f"Ipopt rejected the options: {reason}", path="solver.ipopt") from None
 
 
 def summarise(solver: ca.Function) -> tuple[str, bool, int, dict[str, Any]]:

@@ -8,7 +8,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from popocp.direct.base import ipopt_options, summarise
+from popocp.direct.base import ipopt_options, make_solver, summarise
 from popocp.reduced import ReducedProblem
 from popocp.solution import Solution
 
@@ -36,8 +36,8 @@ class MultipleShooting:
         objective = (-ca.dot(ca.DM(disc.terminal_weights), states[:, -1])
                      + problem.epsilon * problem.interval * ca.sumsqr(controls))
         options = ipopt_options({"mumps_pivot_order": MUMPS_ORDERING, **ipopt_user}, verbose)
-        solver = ca.nlpsol("popocp_multiple_shooting", "ipopt",
-                           {"x": ca.vec(variables), "f": objective, "g": ca.vec(defects)}, options)
+        solver = make_solver("popocp_multiple_shooting",
+                             {"x": ca.vec(variables), "f": objective, "g": ca.vec(defects)}, options)
         lower = np.vstack([np.tile(disc.model.control_lower[:, None], intervals), np.full((size, intervals), -np.inf)])
         upper = np.vstack([np.tile(disc.model.control_upper[:, None], intervals), np.full((size, intervals), np.inf)])
         start = np.vstack([guess.T, problem.forward(guess)[1:].T])

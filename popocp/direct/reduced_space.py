@@ -8,7 +8,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from popocp.direct.base import ipopt_options, summarise
+from popocp.direct.base import ipopt_options, make_solver, summarise
 from popocp.reduced import ReducedProblem
 from popocp.solution import Solution
 
@@ -81,7 +81,7 @@ class ReducedSpace:
         )
         x = ca.MX.sym("u", n)
         options = {**ipopt_options(ipopt_user, verbose), "grad_f": grad_f, "hess_lag": hess_lag}
-        solver = ca.nlpsol("popocp_reduced", "ipopt", {"x": x, "f": objective(x)}, options)
+        solver = make_solver("popocp_reduced", {"x": x, "f": objective(x)}, options)
         lower = np.broadcast_to(problem.discretization.model.control_lower, shape).ravel()
         upper = np.broadcast_to(problem.discretization.model.control_upper, shape).ravel()
         solution = solver(x0=np.clip(guess, lower.reshape(shape), upper.reshape(shape)).ravel(), lbx=lower, ubx=upper)

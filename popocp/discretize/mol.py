@@ -90,12 +90,6 @@ class Discretization:
         """Total mass ``Σ ρ dx`` over the last axis of stacked states."""
         return np.sum(rho, axis=-1) * self.grid.dx
 
-    def casadi_rhs(self) -> ca.Function:
-        """CasADi SX function ``f(ρ, u) = (A_0 + Σ u_c B_c) ρ``."""
-        rho = ca.SX.sym("rho", self.size)
-        u = ca.SX.sym("u", self.model.n_controls)
-        return ca.Function("f", [rho, u], [self._apply(rho, u)], ["rho", "u"], ["drho"])
-
     def casadi_rk4(self, interval: float, steps: int) -> ca.Function:
         """CasADi SX function ``Φ(ρ, u)``: ``steps`` RK4 steps across one interval."""
         rho0 = ca.SX.sym("rho", self.size)

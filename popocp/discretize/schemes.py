@@ -5,8 +5,9 @@ Each state i moves with velocity ``v_i(x)``; its density obeys
 F_∂ = diag(k1 ∂x, −k2 ∂x, 0)). The flux through a face is ``v_face * ρ_face``,
 where ``ρ_face`` is a fixed linear combination of the cell averages on the
 upwind side of the face. Outside the domain the density is zero (the
-zero-inflow boundary of eq. (13)); mass that flows out through a boundary
-face leaves the domain and is reported.
+zero-inflow boundary of eq. (13)), so an inflow boundary face carries no flux;
+an outflow boundary face takes the first-order upwind value, so that mass only
+ever leaves there. Mass that flows out is reported.
 
 A scheme is one :class:`Scheme` entry in :data:`SCHEMES`; adding one is
 adding its stencil.
@@ -80,15 +81,17 @@ def transport_matrix(face_velocity: np.ndarray, dx: float, scheme: Scheme) -> sp
     -------
     scipy.sparse.csr_matrix
         ``(cells, cells)`` matrix; its columns sum to zero except for the
-        cells whose mass can flow out through a boundary face.
+        cells next to an outflow boundary face, whose sums are negative.
     """
     cells = face_velocity.size - 1
     # flux[f] = sum over (cell, coefficient) of face f; faces 0..cells
     rows, cols, vals = [], [], []
     for face, velocity in enumerate(face_velocity):
-        if velocity == 0.0:
-            continue
-        for offset, coefficient in scheme.stencil.items():
+        if velocity == 0.0 or (face == 0 and velocity > 0) or (face == cells and velocity < 0):
+            continue  # no flow, or an inflow boundary face: zero inflow (eq. (13)) means zero flux
+        # An outflow boundary face has no downwind data: first-order upwind there keeps the outflux v ρ ≥ 0.
+        outflow = face in (0, cells)
+        for offset, coefficient in ({0: 1.0} if outflow else scheme.stencil).items():
             cell = face - 1 + offset if velocity > 0 else face - offset
             if not 0 <= cell < cells:
                 continue  # zero density outside the domain
