@@ -155,8 +155,7 @@ def _line_search(reduced, evaluate, u, value, g, direction, lower, upper, step):
         if ascent <= 0:
             step *= 0.5
             continue
-        evaluation = evaluate(trial)
-        if evaluation[1] >= value + ARMIJO * ascent:
-            return step, trial, evaluation
+        if reduced.objective(trial) >= value + ARMIJO * ascent:  # one forward sweep per trial
+            return step, trial, evaluate(trial)  # the adjoint only for the accepted step (reuses the sweep)
         step *= 0.5
     return None

@@ -27,7 +27,7 @@ round-off for the discretised problem; none is a finite difference.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
@@ -52,6 +52,12 @@ class ReducedProblem:
         Regularisation weight ε of eq. (15).
     steps
         RK4 steps per control interval.
+
+    Notes
+    -----
+    The states and costates of the most recent control are kept, so that the
+    objective, gradient and Hessian of one Ipopt iterate share one forward
+    and one adjoint sweep.
     """
 
     discretization: Discretization
@@ -59,6 +65,17 @@ class ReducedProblem:
     horizon: float
     epsilon: float
     steps: int
+    _last: dict = field(default_factory=dict, init=False, compare=False, repr=False)
+
+    def _sweeps(self, controls: np.ndarray, adjoint: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        """States (and costates) at the interval boundaries for ``controls``, reusing the last ones."""
+        key = controls.tobytes()
+        if self._last.get("key") != key:
+            self._last.clear()
+            self._last.update(key=key, states=self.forward(controls))
+        if adjoint and "costates" not in self._last:
+            self._last["costates"] = self.adjoint(controls)
+        return self._last["states"], self._last.get("costates")
 
     @property
     def interval(self) -> float:
@@ -124,7 +141,7 @@ class ReducedProblem:
     def objective(self, controls: np.ndarray) -> float:
         """``J^ε(u)`` of eq. (15) (to be maximised)."""
         controls = self._check(controls)
-        return self.terminal_value(self.forward(controls)) - self.penalty(controls)
+        return self.terminal_value(self._sweeps(controls, adjoint=False)[0]) - self.penalty(controls)
 
     def switching_integrals(self, controls: np.ndarray, states: np.ndarray, costates: np.ndarray) -> np.ndarray:
         """``p_{k+1}ᵀ ∂_c P(u_k) ρ_k`` for all k, c: the gradient of J without the ε term.
@@ -144,8 +161,7 @@ class ReducedProblem:
     def value_and_gradient(self, controls: np.ndarray) -> tuple[float, float, np.ndarray]:
         """``(J, J^ε, ∂J^ε/∂u)`` with the gradient ``(K, C)`` by the discrete adjoint."""
         controls = self._check(controls)
-        states = self.forward(controls)
-        costates = self.adjoint(controls)
+        states, costates = self._sweeps(controls, adjoint=True)
         gradient = self.switching_integrals(controls, states, costates) - 2 * self.epsilon * self.interval * controls
         J = self.terminal_value(states)
         return J, J - self.penalty(controls), gradient
@@ -160,8 +176,7 @@ class ReducedProblem:
         operators = self._operators
         n_controls = operators.n_controls
         size = self.intervals * n_controls
-        states = self.forward(controls)
-        costates = self.adjoint(controls)
+        states, costates = self._sweeps(controls, adjoint=True)
         hessian = np.zeros((size, size))
         sensitivities = np.zeros((states.shape[1], size))  # column (k, c): ∂ρ_l/∂u_{k,c}
         rows, cols = np.triu_indices(n_controls)
