@@ -44,10 +44,19 @@ def run_job(job: dict, threads: int = 1, timeout: float = 3600) -> dict:
     except subprocess.TimeoutExpired:
         return {"error": f"timeout after {timeout:.0f} s", "wall_s": timeout}
     wall = time.perf_counter() - clock
+    job_commit = commit()
     if done.returncode != 0:
         return {"error": done.stderr.strip().splitlines()[-1] if done.stderr.strip() else f"exit {done.returncode}",
-                "wall_s": wall}
-    return {**json.loads(done.stdout.strip().splitlines()[-1]), "wall_s": wall}
+                "wall_s": wall, "commit": job_commit}
+    return {**json.loads(done.stdout.strip().splitlines()[-1]), "wall_s": wall, "commit": job_commit}
+
+
+def commit() -> str:
+    """Short hash of the checked-out commit (with '+' when the working tree differs from it)."""
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, check=False).stdout.strip()
+
+    return git("rev-parse", "--short", "HEAD") + ("+" if git("status", "--porcelain", "--untracked-files=no") else "")
 
 
 def repeated(job: dict, repeats: int, threads: int = 1) -> dict:
@@ -242,15 +251,16 @@ def write_results(rows: list[dict], info: dict) -> None:
     if reference is not None:
         lines += [f"Richardson-extrapolated J (direct, three finest scaling grids): **{reference:.6f}**.", ""]
     lines += [("| case | cells | threads | wall [s] | build [s] | solve [s] | iterations | J^ε | J vs Richardson | "
-              "peak memory [MB] | status | repeats |"),
-              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|"]
+              "peak memory [MB] | status | repeats | commit |"),
+              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---|"]
     for r in rows:
         deviation = (100 * (r["J"] - reference) / reference) if reference and "J" in r else None
         lines.append(
             f"| {r['case']} | {r.get('cells', '–')} | {r.get('threads', 1)} | {fmt(r.get('wall_s'))} | "
             f"{fmt(r.get('build_s'))} | {fmt(r.get('solve_s'))} | {fmt(r.get('iterations'))} | "
             f"{fmt(r.get('J_eps'), 6)} | {fmt(deviation, 3) + ' %' if deviation is not None else '–'} | "
-            f"{fmt(r.get('peak_memory_mb'), 0)} | {r.get('status', r.get('error', ''))} | {r.get('repeats', 1)} |")
+            f"{fmt(r.get('peak_memory_mb'), 0)} | {r.get('status', r.get('error', ''))} | {r.get('repeats', 1)} | "
+            f"{r.get('commit', '–')} |")
     profiles = [r for r in rows if r["case"] == "profile, direct" and "ipopt_s" in r]
     if profiles:
         lines += ["", "Where the time of a direct solve goes (one run each; Ipopt's callbacks are popocp's numpy code):",
