@@ -56,7 +56,9 @@ def commit() -> str:
     def git(*args: str) -> str:
         return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, check=False).stdout.strip()
 
-    return git("rev-parse", "--short", "HEAD") + ("+" if git("status", "--porcelain", "--untracked-files=no") else "")
+    changed = git("status", "--porcelain", "--untracked-files=no", "--", ".",
+                  ":!benchmarks/RESULTS.md", ":!benchmarks/results.json")  # the run rewrites these itself
+    return git("rev-parse", "--short", "HEAD") + ("+" if changed else "")
 
 
 def repeated(job: dict, repeats: int, threads: int = 1) -> dict:
