@@ -13,7 +13,7 @@ from popocp.reduced import ReducedProblem
 from popocp.solution import Solution
 
 #: MUMPS fill-reducing ordering METIS (5): measured 2.9× faster per iteration than the default choice on 100
-#: cells (upwind3); on 30 cells the default was 25% faster (benchmarks/RESULTS.md). Override with
+#: cells (upwind3); on 30 cells the default was about 30% faster (benchmarks/RESULTS.md). Override with
 #: ``solver.ipopt.mumps_pivot_order``.
 MUMPS_ORDERING = 5
 
