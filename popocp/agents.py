@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from statistics import NormalDist
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -34,6 +34,9 @@ from popocp.spec import Problem
 
 #: Cells of the grid the initial positions are sampled from.
 SAMPLING_CELLS = 100_000
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 
 @dataclass(frozen=True)
@@ -106,7 +109,7 @@ class AgentSimulation:
         ]
         return "\n".join(lines)
 
-    def plot(self):
+    def plot(self) -> Figure:
         """Histograms over the PDE density at the snapshot times (like the paper's Figs. 4-5)."""
         import matplotlib.pyplot as plt
 
@@ -175,9 +178,8 @@ def simulate(
     fine_states = fine.forward(controls)
     snapshot_index = sorted({round(f * problem.intervals) for f in SNAPSHOT_FRACTIONS})
     snapshots = []
-    constant, per_control = problem.model.switching_matrices()
     for k, u in enumerate(controls):
-        rates = constant + np.tensordot(u, per_control, axes=1)  # F_u(u); rates[i, j] = rate(j → i)
+        rates = problem.model.switching_matrix(u)  # F_u(u) of eq. (2); rates[i, j] = rate(j → i)
         _advance(state, x, alive, rates, velocities, problem, rng, exact, dt)
         if k + 1 in snapshot_index:
             snapshots.append(_snapshot((k + 1) * problem.interval, state, x, alive, edges, fine, fine_states[k + 1],

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -13,6 +14,9 @@ from popocp.spec import Problem
 
 #: Relative J^ε difference below which the two methods count as having found the same optimum.
 SAME_OPTIMUM_RTOL = 1e-3
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 
 @dataclass(frozen=True)
@@ -77,7 +81,7 @@ class Comparison:
         lines += ["", f"max |u_direct − u_indirect| = {self.max_control_difference:.4g}", self.verdict()]
         return "\n".join(lines)
 
-    def plot(self):
+    def plot(self) -> Figure:
         """Both controls overlaid, and the indirect cost history (like the paper's Fig. 2)."""
         import matplotlib.pyplot as plt
 

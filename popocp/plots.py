@@ -11,12 +11,15 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
     from popocp.result import Result
 
 
-def plot_controls(result: Result, axes=None):
+def plot_controls(result: Result, axes: Sequence[Axes] | None = None) -> Figure:
     """Step plot of every control against time (Fig. 3)."""
     import matplotlib.pyplot as plt
 
@@ -37,7 +40,7 @@ def plot_controls(result: Result, axes=None):
     return axes[0].figure
 
 
-def plot_density(result: Result, axes=None):
+def plot_density(result: Result, axes: Sequence[Axes] | None = None) -> Figure:
     """Density of every state with non-zero mass at the snapshot times (Figs. 4-5), with the weights."""
     import matplotlib.pyplot as plt
 

@@ -30,7 +30,7 @@ import dataclasses
 import itertools
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -44,6 +44,9 @@ MULTIPLIER_CONVENTION = (
     "λ_k is CasADi's multiplier of g_k = Φ(ρ_k, u_k) − ρ_{k+1} in the Lagrangian f + λᵀg with f = −J^ε; "
     "it equals π(t_{k+1}) = −p_{k+1}, the discrete adjoint of eq. (6) (cell values × dx)"
 )
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 
 @dataclass(frozen=True)
@@ -191,7 +194,7 @@ class CheckReport:
     def _index(self, control: ControlCheck) -> int:
         return [c.name for c in self.controls_checked].index(control.name)
 
-    def plot(self):
+    def plot(self) -> Figure:
         """u_c and I_c on shared time axes."""
         import matplotlib.pyplot as plt
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import yaml
@@ -16,6 +16,12 @@ from popocp.switching import switching_times
 
 #: Snapshot times as fractions of T: 0.6, 1.2, 1.8, 2.4 and 3 h for the paper (Figs. 4-5).
 SNAPSHOT_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from matplotlib.animation import FuncAnimation
+    from matplotlib.figure import Figure
 
 
 @dataclass(frozen=True)
@@ -133,13 +139,13 @@ class Result:
         write_json(directory / "summary.json", self.summary())
         return directory
 
-    def plot(self):
+    def plot(self) -> Figure:
         """Controls (like the paper's Fig. 3) and density snapshots (Figs. 4-5); returns the figure."""
         from popocp import plots
 
         return plots.overview(self)
 
-    def animate(self, interval_ms: int = 80, states=None):
+    def animate(self, interval_ms: int = 80, states: Sequence[str | int] | None = None) -> FuncAnimation:
         """Animate the densities over the interval-boundary times ``t``.
 
         Parameters

@@ -22,7 +22,7 @@ class Transcription(Protocol):
 
     name: str
 
-    def solve(self, problem: ReducedProblem, guess: np.ndarray, ipopt_options: Mapping[str, Any],
+    def solve(self, problem: ReducedProblem, guess: np.ndarray, ipopt_user: Mapping[str, Any],
               verbose: bool) -> Solution:
         """Solve from ``guess`` ``(K, C)``."""
         ...
