@@ -305,7 +305,7 @@ def _hamiltonian(reduced: ReducedProblem, controls: np.ndarray, states: np.ndarr
     n = reduced.steps
     values = []
     for k, u in enumerate(controls):
-        a = reduced.discretization.operator(u)
+        a = reduced.operator(u)
         block = slice(k * n, (k + 1) * n)
         values.append(-np.einsum("ij,ij->i", costates[block], (a @ states[block].T).T))
     return np.concatenate(values)

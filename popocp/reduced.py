@@ -67,6 +67,10 @@ class ReducedProblem:
     steps: int
     _last: dict = field(default_factory=dict, init=False, compare=False, repr=False)
 
+    def operator(self, u: np.ndarray, transpose: bool = False) -> sp.spmatrix:
+        """``A(u) = A_0 + Σ_c u_c B_c`` (or its transpose) for one control value ``u`` (C,)."""
+        return self._operators.at(u, transpose)
+
     def _sweeps(self, controls: np.ndarray, adjoint: bool) -> tuple[np.ndarray, np.ndarray | None]:
         """States (and costates) at the interval boundaries for ``controls``, reusing the last ones."""
         key = controls.tobytes()

@@ -60,8 +60,7 @@ def starting_guesses(problem: Problem) -> list[tuple[str, np.ndarray]]:
     """The spec's guess (or controls CSV) and ``multistart.random`` uniform random guesses."""
     guesses = [("controls csv" if problem.initial_guess is not None else "spec guess", problem.default_guess())]
     rng = np.random.default_rng(problem.seed)
-    lower = np.array([c.lower for c in problem.controls])
-    upper = np.array([c.upper for c in problem.controls])
+    lower, upper = problem.model.control_lower, problem.model.control_upper
     for i in range(problem.multistart_random):
         guesses.append((f"random {i + 1} (seed {problem.seed})",
                         rng.uniform(lower, upper, size=(problem.intervals, len(problem.controls)))))

@@ -62,6 +62,8 @@ class ReducedSpace:
         def gradient(x: np.ndarray) -> np.ndarray:
             return -problem.gradient(u(x)).reshape(-1, 1)
 
+        # nlpsol builds its gradient function from f's derivative even though grad_f is given, so f needs a
+        # Jacobian to exist at construction; Ipopt's iterations call grad_f and hess_lag only.
         keep: list = []  # the callbacks must outlive the solver
 
         def jacobian(name: str) -> ca.Function:

@@ -56,15 +56,6 @@ class Discretization:
         """Length N*M of the state vector."""
         return self.model.n_states * self.grid.cells
 
-    def operator(self, u: np.ndarray) -> sp.csr_matrix:
-        """``A_0 + Σ_c u_c B_c`` for one control value ``u`` (C,)."""
-        a0, controls = self.operators
-        total = a0.copy()
-        for value, matrix in zip(u, controls):
-            if value != 0.0:
-                total = total + value * matrix
-        return total.tocsr()
-
     @cached_property
     def initial_state(self) -> np.ndarray:
         """Cell averages of the initial densities (eq. (8)), stacked."""
