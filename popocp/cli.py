@@ -95,9 +95,12 @@ def _load(args):
 
 def _solve(args) -> int:
     from popocp.io import read_controls_csv
+    from popocp.plots import preload as preload_pyplot
     from popocp.solve import solve
 
     problem = _load(args)
+    if not args.no_figures:
+        preload_pyplot()
     guess = None
     if args.guess is not None:
         guess = read_controls_csv(args.guess, problem.control_names, problem.horizon, problem.intervals,

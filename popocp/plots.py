@@ -19,6 +19,18 @@ if TYPE_CHECKING:
     from popocp.result import Result
 
 
+def preload() -> None:
+    """Import pyplot on a background thread, so that a solve that ends in figures does not wait for it.
+
+    The import then overlaps the solve (whose sparse kernels and Ipopt release
+    the GIL); a later ``import matplotlib.pyplot`` waits for it to finish.
+    """
+    import importlib
+    import threading
+
+    threading.Thread(target=importlib.import_module, args=("matplotlib.pyplot",), daemon=True).start()
+
+
 def plot_controls(result: Result, axes: Sequence[Axes] | None = None) -> Figure:
     """Step plot of every control against time (Fig. 3)."""
     import matplotlib.pyplot as plt

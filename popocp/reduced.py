@@ -34,6 +34,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from popocp.discretize.mol import Discretization
+from popocp.kernels import CSR
 
 
 @dataclass(frozen=True)
@@ -67,9 +68,9 @@ class ReducedProblem:
     steps: int
     _last: dict = field(default_factory=dict, init=False, compare=False, repr=False)
 
-    def operator(self, u: np.ndarray, transpose: bool = False) -> sp.spmatrix:
+    def operator(self, u: np.ndarray, transpose: bool = False) -> sp.csr_matrix:
         """``A(u) = A_0 + Σ_c u_c B_c`` (or its transpose) for one control value ``u`` (C,)."""
-        return self._operators.at(u, transpose)
+        return self._operators.at(u, transpose).to_scipy()
 
     def _sweeps(self, controls: np.ndarray, adjoint: bool) -> tuple[np.ndarray, np.ndarray | None]:
         """States (and costates) at the interval boundaries for ``controls``, reusing the last ones."""
@@ -219,11 +220,13 @@ class ReducedProblem:
 class _AffineOperator:
     """``A(u) = A_0 + Σ_c u_c B_c`` on one common sparsity pattern, so that A(u) costs one vector sum."""
 
-    pattern: sp.csr_matrix
+    pattern: CSR
+    transpose_pattern: CSR
+    transpose_order: np.ndarray  # data of Aᵀ in its CSR order = data of A [transpose_order]
     constant: np.ndarray
     per_control: np.ndarray  # (C, nnz)
-    stacked: sp.csr_matrix  # [B_0; B_1; ...]: (C*n, n)
-    stacked_transpose: sp.csr_matrix  # [B_0ᵀ; B_1ᵀ; ...]
+    stacked: CSR  # [B_0; B_1; ...]: (C*n, n)
+    stacked_transpose: CSR  # [B_0ᵀ; B_1ᵀ; ...]
 
     @property
     def n_controls(self) -> int:
@@ -231,9 +234,7 @@ class _AffineOperator:
 
     @classmethod
     def build(cls, constant: sp.csr_matrix, per_control: tuple[sp.csr_matrix, ...]) -> _AffineOperator:
-        pattern = abs(constant) + sum((abs(b) for b in per_control), sp.csr_matrix(constant.shape))
-        pattern = sp.csr_matrix(pattern)
-        pattern.sort_indices()
+        pattern = CSR.of(abs(constant) + sum((abs(b) for b in per_control), sp.csr_matrix(constant.shape)))
         n = pattern.shape[1]
         keys = np.repeat(np.arange(pattern.shape[0]), np.diff(pattern.indptr)) * n + pattern.indices
 
@@ -243,31 +244,35 @@ class _AffineOperator:
             np.add.at(out, np.searchsorted(keys, coo.row.astype(np.int64) * n + coo.col), coo.data)
             return out
 
-        return cls(pattern, aligned(constant), np.array([aligned(b) for b in per_control]),
-                   sp.vstack(per_control, format="csr"), sp.vstack([b.T for b in per_control], format="csr"))
+        numbered = pattern.with_data(np.arange(1.0, keys.size + 1)).to_scipy()
+        transpose = CSR.of(numbered.T)
+        return cls(pattern, transpose.with_data(np.zeros(keys.size)), transpose.data.astype(np.int64) - 1,
+                   aligned(constant), np.array([aligned(b) for b in per_control]),
+                   CSR.of(sp.vstack(per_control)), CSR.of(sp.vstack([b.T for b in per_control])))
 
-    def at(self, u: np.ndarray, transpose: bool = False) -> sp.spmatrix:
-        """``A(u)`` (or its transpose, the same arrays read as CSC)."""
+    def at(self, u: np.ndarray, transpose: bool = False) -> CSR:
+        """``A(u)`` (or its transpose)."""
         data = self.constant + np.asarray(u) @ self.per_control
-        kind = sp.csc_matrix if transpose else sp.csr_matrix
-        shape = self.pattern.shape[::-1] if transpose else self.pattern.shape
-        return kind((data, self.pattern.indices, self.pattern.indptr), shape=shape, copy=False)
+        if transpose:
+            return self.transpose_pattern.with_data(data[self.transpose_order])
+        return self.pattern.with_data(data)
 
 
-def _rk4(a: sp.spmatrix, x: np.ndarray, h: float) -> np.ndarray:
+def _rk4(a: CSR, x: np.ndarray, h: float) -> np.ndarray:
     """One classical RK4 step of ``x' = a x`` (``x`` a vector or a matrix of columns).
 
     For a linear system RK4 is exactly the Taylor polynomial
-    ``T(ha) = I + ha + (ha)²/2 + (ha)³/6 + (ha)⁴/24``, evaluated here in Horner form.
+    ``T(ha) = I + ha + (ha)²/2 + (ha)³/6 + (ha)⁴/24``, evaluated here in Horner form,
+    ``y ← x + (h/j) a y`` for j = 4, 3, 2, 1.
     """
     y = x
     for j in (4.0, 3.0, 2.0, 1.0):
-        y = x + (h / j) * (a @ y)
+        y = a.scaled(h / j).multiply_add(y, np.array(x, dtype=float, order="C"))
     return y
 
 
 def _rk4_derivatives(
-    a: sp.spmatrix, stacked: sp.csr_matrix, x: np.ndarray, h: float, steps: int, second: bool = False
+    a: CSR, stacked: CSR, x: np.ndarray, h: float, steps: int, second: bool = False
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """``P x`` and its first (and second) derivatives in the controls, ``P = T(h A(u))^n``.
 

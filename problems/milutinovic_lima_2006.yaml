@@ -36,7 +36,7 @@ transitions:
   - {from: left, to: stop, rate: u3}
   - {from: right, to: stop, rate: u3}
 discretization:
-  cells: 200   # J within 0.01% of the grid-converged value (benchmarks/RESULTS.md); 100 cells: 0.15% low
+  cells: 128   # J within 0.05% of the grid-converged value, same schedule as on 200-1600 cells (benchmarks/RESULTS.md); 100 cells: 0.15% low
   scheme: upwind5
 transcription:
   method: reduced

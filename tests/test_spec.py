@@ -79,7 +79,7 @@ def test_paper_spec_loads_with_the_papers_values():
     assert (problem.lower, problem.upper, problem.horizon, problem.intervals) == (0.0, 5.0, 3.0, 100)
     assert problem.epsilon == 1e-7
     assert [(c.lower, c.upper, c.guess) for c in problem.controls] == [(0.0, 2.0, 0.5)] * 3
-    assert (problem.cells, problem.scheme, problem.transcription) == (200, "upwind5", "reduced")
+    assert (problem.cells, problem.scheme, problem.transcription) == (128, "upwind5", "reduced")
     assert problem.multistart_shifts == (-3, 3)
     assert problem.source == str(PAPER)
     np.testing.assert_array_equal(problem.default_guess(), np.full((100, 3), 0.5))
@@ -492,7 +492,7 @@ def test_setting_changes_cells():
     problem = popocp.load(PAPER, ["discretization.cells=120"])
     assert problem.cells == 120
     assert problem.data["discretization"]["cells"] == 120
-    assert popocp.load(PAPER).cells == 200
+    assert popocp.load(PAPER).cells == 128
 
 
 def test_setting_changes_a_control_bound():
