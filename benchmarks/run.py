@@ -175,11 +175,15 @@ def targets(rows: list[dict], reference: float | None) -> list[str]:
         out.append(f"- Paper's problem, direct, end-to-end ≤ 5 s: {direct['wall_s']:.2f} s on {direct['cells']} cells "
                    f"(solve {direct['solve_s']:.2f} s): **{verdict}**; stretch ≤ 2 s: "
                    f"{'met' if direct['wall_s'] <= 2 else 'missed'}.")
+    multistart = by_case.get("paper, direct, spec multi-start (3 starts)")
+    if multistart and "wall_s" in multistart:
+        out.append(f"  The README's command runs the spec's three starts: {multistart['wall_s']:.2f} s end-to-end "
+                   f"(solve {multistart['solve_s']:.2f} s).")
     profiles = [r for r in rows if r["case"] == "profile, direct" and "ipopt_s" in r]
     profile = next((r for r in profiles if direct and r["cells"] == direct.get("cells")), profiles[0] if profiles else None)
     if profile:
         total = profile["presolve_s"] + profile["ipopt_s"]
-        out.append(f"  What limits it (profile on {profile['cells']} cells): the exact dense Hessian of the reduced "
+        out.append(f"  Where the time goes (profile on {profile['cells']} cells): the exact dense Hessian of the reduced "
                    f"problem, {profile['nlp_hess_l_s']:.2f} s of {total:.2f} s "
                    f"({100 * profile['nlp_hess_l_s'] / total:.0f}%, {profile['hessian_calls']} evaluations); "
                    f"Ipopt's own work (KKT solves) is {profile['ipopt_internal_s']:.2f} s."
@@ -317,10 +321,10 @@ def main() -> None:
     previous = HERE / "results.json"
     if previous.exists():  # keep the rows of the case groups not rerun now
         rows = [r for r in json.loads(previous.read_text())["rows"] if r["case"].split(",")[0] not in cases]
-    for name, make in (("profile", lambda: profile_cases([100, 200, 400])),
+    for name, make in (("profile", lambda: profile_cases([100, 128, 200, 400])),
                        ("Monte Carlo", lambda: montecarlo_cases(10**4 if args.quick else 10**6, repeats)),
                        ("paper", lambda: paper_cases(repeats)),
-                       ("scaling", lambda: scaling_cases([50, 100] if args.quick else [100, 200, 400, 800, 1600],
+                       ("scaling", lambda: scaling_cases([50, 100] if args.quick else [100, 128, 200, 400, 800, 1600],
                                                          repeats)),
                        ("options", lambda: option_cases(50 if args.quick else 100, 20 if args.quick else 30)),
                        ("peer", lambda: peer_cases([20] if args.quick else [30, 50, 100], 20 if args.quick else 50))):
