@@ -174,7 +174,7 @@ def simulate(
     alive = np.ones(robots, dtype=bool)
     bins = bins or problem.cells
     edges = np.linspace(problem.lower, problem.upper, bins + 1)
-    fine = reduced_problem(problem, cells=problem.cells * problem.fine_factor)
+    fine = reduced_problem(problem, cells=problem.refined_shape(problem.fine_factor))
     fine_states = fine.forward(controls)
     snapshot_index = sorted({round(f * problem.intervals) for f in SNAPSHOT_FRACTIONS})
     snapshots = []
@@ -192,7 +192,7 @@ def simulate(
     return AgentSimulation(
         problem=problem, robots=robots, seed=seed,
         J_mc=float(weights.mean()), standard_error=float(weights.std(ddof=1) / np.sqrt(robots)) if robots > 1 else 0.0,
-        J=coarse.J, J_fine=fine.terminal_value(fine_states), fine_cells=fine.discretization.grid.cells,
+        J=coarse.J, J_fine=fine.terminal_value(fine_states), fine_cells=fine.discretization.grid.size,
         lost=int(robots - alive.sum()), bin_edges=edges, snapshots=tuple(snapshots),
         wall_time_s=time.perf_counter() - clock, exact=exact, dt=None if exact else dt,
         final_states=np.where(alive, state, -1), final_positions=x,
@@ -203,10 +203,11 @@ def _velocities(problem: Problem) -> tuple[list, bool]:
     """Per-state velocity: a float when constant (exact simulation), else the expression."""
     out, exact = [], True
     for s in problem.states:
-        if s.velocity.is_constant():
-            out.append(float(s.velocity(x=np.zeros(1))[0]))
+        (velocity,) = s.velocity
+        if velocity.is_constant():
+            out.append(float(velocity(x=np.zeros(1))[0]))
         else:
-            out.append(s.velocity)
+            out.append(velocity)
             exact = False
     return out, exact
 

@@ -1,11 +1,12 @@
 """The population model of eqs. (1)-(2), independent of any grid.
 
 A robot is a stochastic hybrid automaton: a discrete state ``q`` and a
-position ``x``. In state ``i`` it moves with velocity ``v_i(x)``; it jumps
-from state ``j`` to state ``i`` at a rate that is either a control or a
-constant. The densities ``ρ_i(x, t)`` obey
+position ``x`` (a point of an interval, or of a rectangle in the plane). In
+state ``i`` it moves with velocity ``v_i(x)``; it jumps from state ``j`` to
+state ``i`` at a rate that is either a control or a constant. The densities
+``ρ_i(x, t)`` obey
 
-    ∂ρ/∂t = F_u(u) ρ − ∂(v ρ)/∂x,                                   (1)
+    ∂ρ/∂t = F_u(u) ρ − ∇·(v ρ),                                     (1)
 
 where the column ``j`` of the switching matrix ``F_u`` holds the rates out of
 ``j`` (eq. (2)): ``F_u[i, j] = rate(j → i)`` and
@@ -20,7 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-Function1D = Callable[[np.ndarray], np.ndarray]
+Field = Callable[..., np.ndarray]
+"""A vectorised function of the coordinates: ``f(x)`` on an interval, ``f(x, y)`` in the plane."""
 
 
 @dataclass(frozen=True)
@@ -35,16 +37,24 @@ class Transition:
 
 @dataclass(frozen=True)
 class PopulationModel:
-    """Everything eq. (1) needs, as functions of ``x``; built from a spec."""
+    """Everything eq. (1) needs, as functions of the coordinates; built from a spec.
+
+    ``velocities[i][a]`` is the component along axis ``a`` of state ``i``'s velocity.
+    """
 
     state_names: tuple[str, ...]
     control_names: tuple[str, ...]
     control_lower: np.ndarray
     control_upper: np.ndarray
-    velocities: tuple[Function1D, ...]
-    initial_densities: tuple[Function1D, ...]
-    weights: tuple[Function1D, ...]
+    velocities: tuple[tuple[Field, ...], ...]
+    initial_densities: tuple[Field, ...]
+    weights: tuple[Field, ...]
     transitions: tuple[Transition, ...]
+
+    @property
+    def dimension(self) -> int:
+        """Dimension of the operating space (1 or 2)."""
+        return len(self.velocities[0])
 
     @property
     def n_states(self) -> int:

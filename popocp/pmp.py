@@ -285,7 +285,7 @@ def check(
             multipliers_source = "ipopt (from another grid: not compared)"
     return CheckReport(
         problem=problem,
-        cells=sampled.discretization.grid.cells,
+        cells=sampled.discretization.grid.size,
         J=J,
         controls_checked=checks,
         t=t,

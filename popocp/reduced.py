@@ -27,6 +27,7 @@ round-off for the discretised problem; none is a finite difference.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -157,10 +158,16 @@ class ReducedProblem:
             ``(K, C)``; equal to ``−ΔT × I_c`` on interval k in the notation of eq. (14).
         """
         operators = self._operators
+        n_states = self.discretization.model.n_states
+        switching = self.discretization.model.switching_matrices()[1]  # G_c of B_c = G_c ⊗ I (eq. (2))
         out = np.empty((self.intervals, operators.n_controls))
         for k, u in enumerate(controls):
-            _, firsts, _ = _rk4_derivatives(operators.at(u), operators.stacked, states[k], self.h, self.steps)
-            out[k] = costates[k + 1] @ firsts
+            a, a_t = operators.at(u), operators.at(u, transpose=True)
+            inner = np.zeros((n_states, n_states))
+            for x, q in zip(_chain(a, states[k], self.h, self.steps),
+                            _chain(a_t, costates[k + 1], self.h, self.steps)[::-1]):
+                inner += _derivative_pairing(a, a_t, x, q, self.h, n_states)
+            out[k] = np.tensordot(switching, inner, axes=([1, 2], [0, 1]))
         return out
 
     def value_and_gradient(self, controls: np.ndarray) -> tuple[float, float, np.ndarray]:
@@ -269,6 +276,34 @@ def _rk4(a: CSR, x: np.ndarray, h: float) -> np.ndarray:
     for j in (4.0, 3.0, 2.0, 1.0):
         y = a.scaled(h / j).multiply_add(y, np.array(x, dtype=float, order="C"))
     return y
+
+
+def _chain(a: CSR, x: np.ndarray, h: float, steps: int) -> list[np.ndarray]:
+    """``[x, T x, …, T^{steps−1} x]`` with ``T = T(h a)``: the values at the start of every RK4 step."""
+    out = [x]
+    for _ in range(steps - 1):
+        out.append(_rk4(a, out[-1], h))
+    return out
+
+
+def _derivative_pairing(a: CSR, a_t: CSR, x: np.ndarray, q: np.ndarray, h: float, n_states: int) -> np.ndarray:
+    """``S`` (N, N) with ``qᵀ ∂T x = Σ_ab G[a, b] S[a, b]`` for every direction ``B = G ⊗ I`` of ``A``.
+
+    ``T(hA) = Σ_{m≤4} (hA)^m / m!``, so ``∂T = Σ_m h^m/m! Σ_{i+j=m−1} A^j B A^i`` and
+    ``qᵀ ∂T x = Σ_{i+j≤3} h^{i+j+1}/(i+j+1)! ((Aᵀ)^j q)ᵀ B (A^i x)``. With ``B = G ⊗ I``
+    (a control acts on the states cell by cell), ``vᵀ B w = Σ_ab G[a, b] (V Wᵀ)[a, b]``
+    for the state-by-cell matrices V, W: one small Gram matrix serves every control.
+    """
+    powers, adjoint_powers = [x], [q]
+    for _ in range(3):
+        powers.append(a @ powers[-1])
+        adjoint_powers.append(a_t @ adjoint_powers[-1])
+    coefficient = [h ** (m + 1) / math.factorial(m + 1) for m in range(4)]
+    out = np.zeros((n_states, n_states))
+    for i, power in enumerate(powers):
+        weight = sum(coefficient[i + j] * adjoint_powers[j] for j in range(4 - i))
+        out += weight.reshape(n_states, -1) @ power.reshape(n_states, -1).T
+    return out
 
 
 def _rk4_derivatives(

@@ -44,8 +44,11 @@ class Result:
         Whether the solver converged, its status string and a one-line message.
     controls
         ``(K, C)`` controls, constant on each interval.
+    x, y
+        Cell centres along x, and along y for a plane problem (else None).
     rho
-        ``(N, K + 1, M)`` cell averages at the interval boundaries ``t``.
+        ``(N, K + 1, M)`` cell averages at the interval boundaries ``t``; in the
+        plane M = nx·ny in the cell order ``i * ny + j`` (see :meth:`density`).
     J, J_eps
         Eq. (3) and eq. (15) on the solve grid.
     J_fine
@@ -81,6 +84,12 @@ class Result:
     starts: tuple[Start, ...] = ()
     winner: str = ""
     cost_history: np.ndarray | None = field(default=None, repr=False)
+    y: np.ndarray | None = None
+
+    def density(self, state: str | int, index: int) -> np.ndarray:
+        """Density of one state at ``t[index]``: ``(M,)`` on an interval, ``(nx, ny)`` in the plane."""
+        i = self.problem.state_names.index(state) if isinstance(state, str) else state
+        return self.rho[i, index].reshape(self.problem.grid_shape)
 
     @property
     def switching_times(self) -> dict[str, list[float]]:
@@ -103,7 +112,7 @@ class Result:
             "iterations": self.iterations,
             "wall_time_s": self.wall_time_s,
             "switching_times": self.switching_times,
-            "grid": {"cells": int(self.x.size), "scheme": self.problem.scheme,
+            "grid": {"cells": self.problem.cells, "shape": list(self.problem.grid_shape), "scheme": self.problem.scheme,
                      "fine_cells": self.fine_cells, "rk4_steps_per_interval": self.steps_per_interval},
             "method": self.method,
             "transcription": self.transcription,
@@ -126,7 +135,9 @@ class Result:
                      + yaml.safe_dump(spec, sort_keys=False, allow_unicode=True))
         write_controls_csv(directory / "controls.csv", self.problem.control_names, self.problem.horizon, self.controls)
         arrays = {"x": self.x, "t": self.t, "rho": self.rho, "states": np.array(self.problem.state_names),
-                  "multipliers": self.multipliers}
+                  "shape": np.array(self.problem.grid_shape), "multipliers": self.multipliers}
+        if self.y is not None:
+            arrays["y"] = self.y
         if self.cost_history is not None:
             arrays["cost_history"] = self.cost_history
             rows = ["iteration,J,J_eps", *(f"{k},{J:.17g},{Je:.17g}" for k, (J, Je) in enumerate(self.cost_history))]

@@ -31,8 +31,8 @@ class Evaluation:
     min_density: float
 
 
-def reduced_problem(problem: Problem, cells: int | None = None) -> ReducedProblem:
-    """The discretised problem on the spec's grid (or on ``cells`` cells)."""
+def reduced_problem(problem: Problem, cells: int | tuple[int, ...] | None = None) -> ReducedProblem:
+    """The discretised problem on the spec's grid (or with ``cells`` cells per axis)."""
     disc = problem.discretize(cells=cells)
     if problem.steps_per_interval is not None and cells is None:
         steps = problem.steps_per_interval
@@ -51,9 +51,9 @@ def evaluate(reduced: ReducedProblem, controls: np.ndarray) -> Evaluation:
 
 
 def fine_value(problem: Problem, controls: np.ndarray) -> tuple[float, int]:
-    """J of ``controls`` re-simulated on a grid ``fine_factor`` times finer; returns ``(J_fine, cells)``."""
-    cells = problem.cells * problem.fine_factor
-    return evaluate(reduced_problem(problem, cells=cells), controls).J, cells
+    """J of ``controls`` re-simulated on a grid ``fine_factor`` times finer per axis; returns ``(J_fine, cells)``."""
+    fine = reduced_problem(problem, cells=problem.refined_shape(problem.fine_factor))
+    return evaluate(fine, controls).J, fine.discretization.grid.size
 
 
 def starting_guesses(problem: Problem) -> list[tuple[str, np.ndarray]]:
@@ -129,7 +129,8 @@ def solve(
     def run(label: str, start: np.ndarray) -> None:
         nonlocal best
         if announce:
-            announce(f"start '{label}' ({method}/{name}, {problem.cells} cells, {problem.scheme})")
+            announce(f"start '{label}' ({method}/{name}, {'×'.join(map(str, problem.grid_shape))} cells, "
+                     f"{problem.scheme})")
         solution = run_solver(reduced, start)
         evaluation = evaluate(reduced, solution.controls)
         starts.append(Start(label, evaluation.J_eps, solution.status, solution.iterations))
@@ -145,7 +146,7 @@ def solve(
     label, solution, evaluation = best
     J_fine, fine_cells = fine_value(problem, solution.controls)
     disc = reduced.discretization
-    n_states, cells = problem.model.n_states, disc.grid.cells
+    n_states, cells = problem.model.n_states, disc.grid.size
     return Result(
         problem=problem,
         method=method,
@@ -154,7 +155,8 @@ def solve(
         status=solution.status,
         message=f"{name}: {solution.status} after {solution.iterations} iterations (start '{label}')",
         controls=solution.controls,
-        x=disc.grid.centers,
+        x=disc.grid.axes[0].centers,
+        y=disc.grid.axes[1].centers if problem.dimension == 2 else None,
         t=np.linspace(0.0, problem.horizon, problem.intervals + 1),
         rho=evaluation.states.reshape(-1, n_states, cells).transpose(1, 0, 2),
         J=evaluation.J,

@@ -24,7 +24,7 @@ from typing import Any
 import jsonschema
 import numpy as np
 
-from popocp.discretize.grid import Grid
+from popocp.discretize.grid import Grid, PlaneGrid
 from popocp.discretize.mol import Discretization
 from popocp.discretize.schemes import SCHEMES
 from popocp.errors import SpecError
@@ -38,11 +38,18 @@ TRANSCRIPTIONS = ("reduced", "multiple_shooting")
 DEFAULTS: dict[str, Any] = {
     "intervals": 100,
     "epsilon": 0.0,
-    "discretization": {"cells": 100, "scheme": "upwind5", "fine_factor": 16},
+    "discretization": {"cells": 100, "scheme": "upwind5"},
     "transcription": {"method": "reduced", "steps_per_interval": "auto", "presolve": "ncg"},
     "multistart": {"random": 0, "shifts": [], "seed": 0},
     "solver": {"ipopt": {}, "ncg": {}},
 }
+
+
+#: Default ``discretization.fine_factor`` (refinement per axis for J_fine) by dimension.
+FINE_FACTOR = {1: 16, 2: 4}
+
+#: Names of the coordinates, by axis.
+AXES = ("x", "y")
 
 
 class SpecWarning(UserWarning):
@@ -51,10 +58,10 @@ class SpecWarning(UserWarning):
 
 @dataclass(frozen=True)
 class State:
-    """A discrete state q with velocity ``v(x)``, initial density and terminal weight."""
+    """A discrete state q with velocity ``v(x)`` (one expression per axis), initial density and terminal weight."""
 
     name: str
-    velocity: Expression
+    velocity: tuple[Expression, ...]
     initial: Expression
     weight: Expression
 
@@ -75,15 +82,14 @@ class Problem:
 
     name: str
     description: str
-    lower: float
-    upper: float
+    domain: tuple[tuple[float, float], ...]
     horizon: float
     intervals: int
     epsilon: float
     states: tuple[State, ...]
     controls: tuple[Control, ...]
     transitions: tuple[Transition, ...]
-    cells: int
+    grid_shape: tuple[int, ...]
     scheme: str
     fine_factor: int
     transcription: str
@@ -97,6 +103,26 @@ class Problem:
     initial_guess: np.ndarray | None = field(compare=False)
     source: str = "<spec>"
     data: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
+
+    @property
+    def dimension(self) -> int:
+        """Dimension of the operating space: 1 (an interval) or 2 (a rectangle)."""
+        return len(self.domain)
+
+    @property
+    def lower(self) -> float:
+        """Lower end of the x-range."""
+        return self.domain[0][0]
+
+    @property
+    def upper(self) -> float:
+        """Upper end of the x-range."""
+        return self.domain[0][1]
+
+    @property
+    def cells(self) -> int:
+        """Number of cells of the grid (all axes)."""
+        return math.prod(self.grid_shape)
 
     @property
     def interval(self) -> float:
@@ -126,16 +152,29 @@ class Problem:
             control_names=self.control_names,
             control_lower=np.array([c.lower for c in self.controls]),
             control_upper=np.array([c.upper for c in self.controls]),
-            velocities=tuple(_of_x(s.velocity) for s in self.states),
-            initial_densities=tuple(_of_x(s.initial) for s in self.states),
-            weights=tuple(_of_x(s.weight) for s in self.states),
+            velocities=tuple(tuple(self._field(v) for v in s.velocity) for s in self.states),
+            initial_densities=tuple(self._field(s.initial) for s in self.states),
+            weights=tuple(self._field(s.weight) for s in self.states),
             transitions=self.transitions,
         )
 
-    def discretize(self, cells: int | None = None, scheme: str | None = None) -> Discretization:
+    def _field(self, expression: Expression):
+        names = AXES[:self.dimension]
+        return lambda *coordinates: expression(**dict(zip(names, coordinates)))
+
+    def grid(self, cells: int | tuple[int, ...] | None = None) -> Grid | PlaneGrid:
+        """The spec's grid, or one with ``cells`` cells per axis (an int: the same on every axis)."""
+        shape = self.grid_shape if cells is None else _shape(cells, self.dimension)
+        axes = [Grid(low, high, n) for (low, high), n in zip(self.domain, shape)]
+        return axes[0] if self.dimension == 1 else PlaneGrid(*axes)
+
+    def refined_shape(self, factor: int) -> tuple[int, ...]:
+        """The spec's cells per axis, each times ``factor``."""
+        return tuple(n * factor for n in self.grid_shape)
+
+    def discretize(self, cells: int | tuple[int, ...] | None = None, scheme: str | None = None) -> Discretization:
         """The model on a grid (the spec's, unless ``cells``/``scheme`` are given)."""
-        grid = Grid(self.lower, self.upper, self.cells if cells is None else cells)
-        return Discretization(self.model, grid, self.scheme if scheme is None else scheme)
+        return Discretization(self.model, self.grid(cells), self.scheme if scheme is None else scheme)
 
     def default_guess(self) -> np.ndarray:
         """``(K, C)`` initial guess: the controls CSV if given, else each control's ``guess``."""
@@ -148,8 +187,8 @@ class Problem:
         return build_problem(apply_overrides(dict(self.data), settings), self.source)
 
 
-def _of_x(expression: Expression):
-    return lambda x: expression(x=x)
+def _shape(cells: int | Iterable[int], dimension: int) -> tuple[int, ...]:
+    return (int(cells),) * dimension if isinstance(cells, (int, np.integer)) else tuple(int(n) for n in cells)
 
 
 def load(path: str | Path, settings: Mapping[str, Any] | Iterable[str] = ()) -> Problem:
@@ -214,25 +253,41 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[tuple, int] 
     merged = _with_defaults(data)
 
     parameters = merged.get("parameters", {})
-    lower, upper = (float(v) for v in merged["domain"]["x"])
-    if not upper > lower:
-        raise fail(("domain", "x"), f"upper end {upper} must exceed lower end {lower}")
+    domain = []
+    for axis in AXES:
+        if axis not in merged["domain"]:
+            continue
+        lower, upper = (float(v) for v in merged["domain"][axis])
+        if not upper > lower:
+            raise fail(("domain", axis), f"upper end {upper} must exceed lower end {lower}")
+        domain.append((lower, upper))
+    dimension = len(domain)
+    variables = AXES[:dimension]
+    samples = np.meshgrid(*[np.linspace(low, high, 257 if dimension == 1 else 65) for low, high in domain],
+                          indexing="ij")
 
     def expression(path: tuple, text: Any) -> Expression:
         try:
-            parsed = parse_expression(text, variables=("x",), parameters=parameters)
-            values = parsed(x=np.linspace(lower, upper, 257))
+            parsed = parse_expression(text, variables=variables, parameters=parameters)
+            values = parsed(**dict(zip(variables, samples)))
         except ExpressionError as error:
             raise fail(path, f"bad expression {text!r}: {error}") from None
         if not np.all(np.isfinite(values)):
             raise fail(path, f"expression {text!r} is not finite on the domain")
         return parsed
 
+    def velocity(path: tuple, value: Any) -> tuple[Expression, ...]:
+        components = value if isinstance(value, list) else [value]
+        if len(components) != dimension:
+            wanted = "one expression" if dimension == 1 else f"a list of {dimension} expressions [vx, vy]"
+            raise fail(path, f"the domain has {dimension} dimension(s), so the velocity must be {wanted}")
+        return tuple(expression((*path, i) if isinstance(value, list) else path, c) for i, c in enumerate(components))
+
     states = []
     for i, item in enumerate(merged["states"]):
         states.append(State(
             name=item["name"],
-            velocity=expression(("states", i, "velocity"), item["velocity"]),
+            velocity=velocity(("states", i, "velocity"), item["velocity"]),
             initial=expression(("states", i, "initial"), item.get("initial", 0)),
             weight=expression(("states", i, "weight"), item.get("weight", 0)),
         ))
@@ -280,12 +335,17 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[tuple, int] 
                    f"unknown transcription {transcription['method']!r} (allowed: {', '.join(TRANSCRIPTIONS)})")
     steps = transcription["steps_per_interval"]
 
+    cells = disc["cells"]
+    if isinstance(cells, list) and len(cells) != dimension:
+        raise fail(("discretization", "cells"), f"give one cell count per axis ({dimension}), or a single integer")
+    fine_factor = int(disc.get("fine_factor", FINE_FACTOR[dimension]))
+
     horizon, intervals = float(merged["horizon"]), int(merged["intervals"])
-    grid = np.linspace(lower, upper, 257)
-    max_speed = max(float(np.max(np.abs(s.velocity(x=grid)))) for s in states)
-    if max_speed * horizon / intervals >= upper - lower:
-        raise fail(("domain", "x"), f"domain of length {upper - lower:g} is crossed within one control interval "
-                                    f"(max speed {max_speed:g} × ΔT {horizon / intervals:g}); enlarge it")
+    for a, (low, high) in enumerate(domain):
+        speed = max(float(np.max(np.abs(s.velocity[a](**dict(zip(variables, samples)))))) for s in states)
+        if speed * horizon / intervals >= high - low:
+            raise fail(("domain", AXES[a]), f"domain of length {high - low:g} is crossed within one control interval "
+                                            f"(max speed {speed:g} × ΔT {horizon / intervals:g}); enlarge it")
 
     guess = None
     if "controls_csv" in merged.get("initial_guess", {}):
@@ -299,17 +359,16 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[tuple, int] 
     problem = Problem(
         name=merged["name"],
         description=merged.get("description", "").strip(),
-        lower=lower,
-        upper=upper,
+        domain=tuple(domain),
         horizon=horizon,
         intervals=intervals,
         epsilon=float(merged["epsilon"]),
         states=tuple(states),
         controls=tuple(controls),
         transitions=tuple(transitions),
-        cells=int(disc["cells"]),
+        grid_shape=_shape(cells, dimension),
         scheme=disc["scheme"],
-        fine_factor=int(disc["fine_factor"]),
+        fine_factor=fine_factor,
         transcription=transcription["method"],
         steps_per_interval=None if steps == "auto" else int(steps),
         presolve=transcription["presolve"],
@@ -345,6 +404,14 @@ def _check_plain(data: dict, fail) -> None:
 
 
 def _schema_message(error: jsonschema.ValidationError) -> str:
+    if error.validator == "oneOf" and error.context:  # say what is wrong in the branch of the right type
+        specific = [e for e in error.context if not (e.validator == "type" and not e.relative_path)]
+        if specific:
+            return _schema_message(specific[0])
+        wanted = []
+        for e in error.context:
+            wanted += e.validator_value if isinstance(e.validator_value, list) else [e.validator_value]
+        return f"must be {' or '.join(dict.fromkeys(wanted))}, got {type(error.instance).__name__} {error.instance!r}"
     if error.validator == "additionalProperties":
         allowed = sorted(error.schema.get("properties", {}))
         extra = sorted(set(error.instance) - set(allowed))
@@ -378,7 +445,7 @@ def _unique_names(items, section: str, fail) -> dict[str, int]:
 
 
 def _warn_about_mass(problem: Problem) -> None:
-    grid = Grid(problem.lower, problem.upper, 4096)
-    mass = sum(float(np.sum(grid.cell_averages(f)) * grid.dx) for f in problem.model.initial_densities)
+    grid = problem.grid(4096 if problem.dimension == 1 else 256)
+    mass = sum(float(np.sum(grid.cell_averages(f)) * grid.cell_volume) for f in problem.model.initial_densities)
     if abs(mass - 1.0) > 1e-3:
         warnings.warn(f"{problem.source}: initial densities integrate to {mass:.6g}, not 1", SpecWarning, stacklevel=3)

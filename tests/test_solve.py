@@ -74,7 +74,8 @@ def test_cli_solve_writes_every_output_file(tmp_path):
     for key in ("J", "J_eps", "J_fine", "status", "success", "iterations", "wall_time_s", "switching_times",
                 "grid", "method", "spec_sha256", "popocp_version", "mass_out", "min_density"):
         assert key in summary
-    assert summary["grid"] == {"cells": 40, "scheme": "upwind5", "fine_cells": 640, "rk4_steps_per_interval": 1}
+    assert summary["grid"] == {"cells": 40, "shape": [40], "scheme": "upwind5", "fine_cells": 640,
+                               "rk4_steps_per_interval": 1}
     lines = (out / "controls.csv").read_text().splitlines()
     assert lines[0] == "t_start,t_end,u1,u2,u3" and len(lines) == 101
     density = np.load(out / "density.npz")
@@ -88,7 +89,9 @@ def test_cli_solve_writes_every_output_file(tmp_path):
 
 @pytest.mark.parametrize("spec", sorted((ROOT / "problems").glob("*.yaml")), ids=lambda p: p.stem)
 def test_every_spec_solves_on_a_coarse_grid(spec):
-    problem = popocp.load(spec, ["discretization.cells=30", "multistart.shifts=[]", "multistart.random=0"])
+    coarse = ["discretization.cells=30"] if "y" not in popocp.load(spec).data["domain"] else [
+        "discretization.cells=10", "intervals=20"]  # in the plane: 10 × 10 cells, 100 controls
+    problem = popocp.load(spec, [*coarse, "multistart.shifts=[]", "multistart.random=0"])
     result = popocp.solve(problem)
     assert result.success, result.status
     assert np.all(np.isfinite(result.controls))

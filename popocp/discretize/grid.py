@@ -1,11 +1,14 @@
-"""Uniform finite-volume grid on the interval domain X = [a, b].
+"""Uniform finite-volume grids: :class:`Grid` on an interval X = [a, b], :class:`PlaneGrid` on a rectangle.
 
-The unknowns are cell averages ``rho_bar[j] = (1/dx) * int_{cell j} rho dx``.
-Functions given as expressions in ``x`` (initial densities, eq. (8), and
-terminal weights, eq. (9)) are turned into cell averages, and the terminal
+The unknowns are cell averages ``rho_bar[j] = (1/|cell|) * int_{cell j} rho``.
+Functions given as expressions in ``x`` (and ``y``) (initial densities, eq. (8),
+and terminal weights, eq. (9)) are turned into cell averages, and the terminal
 functional J = int_X w' rho(x, T) dx of eq. (3) into a weight vector ``omega``
 with ``J = omega @ rho_bar``, both by Gauss-Legendre quadrature, so that the
 accuracy of J is limited by the scheme and not by the way J is evaluated.
+
+A plane grid numbers its cells ``i * ny + j`` (``i`` along x, ``j`` along y),
+i.e. C order of an ``(nx, ny)`` array.
 """
 
 from __future__ import annotations
@@ -20,6 +23,16 @@ import numpy as np
 QUADRATURE_POINTS = 8
 
 
+def _parabola_basis(xi: np.ndarray) -> np.ndarray:
+    """``(3, q)``: the weights of ``ρ_{j−1}, ρ_j, ρ_{j+1}`` in the parabola with those three cell averages.
+
+    Evaluated at the offsets ``xi`` ∈ [−1/2, 1/2] of cell j:
+    ``ρ(ξ) = ρ_j + (ρ_{j+1} − ρ_{j−1}) ξ/2 + (ρ_{j+1} − 2ρ_j + ρ_{j−1}) (ξ² − 1/12)/2``.
+    """
+    curvature = 0.5 * (xi**2 - 1.0 / 12.0)
+    return np.array([-0.5 * xi + curvature, 1.0 - 2.0 * curvature, 0.5 * xi + curvature])
+
+
 @dataclass(frozen=True)
 class Grid:
     """A uniform grid of ``cells`` finite volumes on ``[lower, upper]``."""
@@ -27,6 +40,32 @@ class Grid:
     lower: float
     upper: float
     cells: int
+
+    dimension = 1
+
+    @property
+    def shape(self) -> tuple[int]:
+        """Cells per axis."""
+        return (self.cells,)
+
+    @property
+    def size(self) -> int:
+        """Number of cells."""
+        return self.cells
+
+    @property
+    def cell_volume(self) -> float:
+        """Cell width (the measure of a cell)."""
+        return self.dx
+
+    @property
+    def axes(self) -> tuple[Grid]:
+        """The one-dimensional grid of every axis."""
+        return (self,)
+
+    def refined(self, factor: int) -> Grid:
+        """The same interval with ``factor`` times as many cells."""
+        return Grid(self.lower, self.upper, self.cells * factor)
 
     @property
     def dx(self) -> float:
@@ -90,16 +129,85 @@ class Grid:
         """
         points, xi, weights = self._quadrature()
         values = np.broadcast_to(np.asarray(function(points), dtype=float), points.shape)
-        m0 = values @ weights
-        m1 = values @ (weights * xi)
-        m2 = values @ (weights * xi**2)
-        # Parabola on cell j: rho_j + (rho_{j+1} - rho_{j-1}) ξ / 2
-        #                      + (rho_{j+1} - 2 rho_j + rho_{j-1}) (ξ² - 1/12) / 2
-        curvature = 0.5 * (m2 - m0 / 12.0)
-        own = m0 - 2.0 * curvature
-        right_neighbour = 0.5 * m1 + curvature  # coefficient of rho_{j+1} in cell j
-        left_neighbour = -0.5 * m1 + curvature  # coefficient of rho_{j-1} in cell j
-        omega = own.copy()
-        omega[1:] += right_neighbour[:-1]
-        omega[:-1] += left_neighbour[1:]
+        moments = values @ (weights * _parabola_basis(xi)).T  # (cells, 3): ∫ w × basis over each cell
+        omega = moments[:, 1].copy()
+        omega[1:] += moments[:-1, 2]  # cell j−1's parabola uses ρ_j as its right neighbour
+        omega[:-1] += moments[1:, 0]
         return self.dx * omega
+
+
+@dataclass(frozen=True)
+class PlaneGrid:
+    """A uniform grid on the rectangle ``x.lower ≤ x ≤ x.upper``, ``y.lower ≤ y ≤ y.upper``.
+
+    Parameters
+    ----------
+    x, y
+        The one-dimensional grid of each axis.
+    """
+
+    x: Grid
+    y: Grid
+
+    dimension = 2
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """Cells per axis ``(nx, ny)``."""
+        return (self.x.cells, self.y.cells)
+
+    @property
+    def size(self) -> int:
+        """Number of cells ``nx * ny``."""
+        return self.x.cells * self.y.cells
+
+    @property
+    def cell_volume(self) -> float:
+        """Cell area ``dx * dy``."""
+        return self.x.dx * self.y.dx
+
+    @property
+    def axes(self) -> tuple[Grid, Grid]:
+        """The one-dimensional grid of every axis."""
+        return (self.x, self.y)
+
+    def refined(self, factor: int) -> PlaneGrid:
+        """The same rectangle with ``factor`` times as many cells along each axis."""
+        return PlaneGrid(self.x.refined(factor), self.y.refined(factor))
+
+    @cached_property
+    def centers(self) -> tuple[np.ndarray, np.ndarray]:
+        """Cell-centre coordinates ``(X, Y)``, each ``(nx, ny)``."""
+        return tuple(np.meshgrid(self.x.centers, self.y.centers, indexing="ij"))
+
+    def _quadrature(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Tensor Gauss rule: points X, Y ``(nx, ny, q, q)``, offsets ξ, η ``(q,)`` and weights ``(q, q)``."""
+        px, xi, wx = self.x._quadrature()
+        py, eta, wy = self.y._quadrature()
+        X = px[:, None, :, None] + 0 * py[None, :, None, :]
+        Y = py[None, :, None, :] + 0 * px[:, None, :, None]
+        return X, Y, xi, eta, wx[:, None] * wy[None, :]
+
+    def cell_averages(self, function: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> np.ndarray:
+        """Average ``function(x, y)`` over every cell; returns ``(nx * ny,)`` in cell order."""
+        X, Y, _, _, weights = self._quadrature()
+        values = np.broadcast_to(np.asarray(function(X, Y), dtype=float), X.shape)
+        return np.einsum("ijab,ab->ij", values, weights).ravel()
+
+    def functional_weights(self, function: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> np.ndarray:
+        """Weight vector ``omega`` with ``omega @ rho_bar ≈ ∫∫ w(x, y) rho(x, y) dx dy``.
+
+        The two-dimensional analogue of :meth:`Grid.functional_weights`: in each
+        cell ``rho`` is the tensor product of the one-dimensional parabolic
+        reconstructions (the 3 × 3 neighbourhood, zero outside the domain),
+        which keeps every cell average and is exact for quadratics.
+        """
+        X, Y, xi, eta, weights = self._quadrature()
+        values = np.broadcast_to(np.asarray(function(X, Y), dtype=float), X.shape)
+        moments = np.einsum("ijab,ab,ka,lb->ijkl", values, weights, _parabola_basis(xi), _parabola_basis(eta))
+        nx, ny = self.shape
+        omega = np.zeros((nx + 2, ny + 2))  # one ghost layer, dropped: zero density outside (eq. (13))
+        for k in range(3):
+            for m in range(3):
+                omega[k:k + nx, m:m + ny] += moments[:, :, k, m]
+        return self.cell_volume * omega[1:-1, 1:-1].ravel()

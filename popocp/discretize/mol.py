@@ -7,6 +7,13 @@ is state ``i`` in cell ``j``). ``A_0`` holds the transport of every state
 (:mod:`popocp.discretize.schemes`) and the constant-rate jumps; ``B_c`` is
 the jump pattern of control ``c`` (eq. (2)) acting cell by cell. The system
 is linear in ρ and affine in u, which every solver in the package exploits.
+
+In the plane the transport is assembled dimension by dimension: every row
+of cells along x is a one-dimensional transport with the x-velocity at its
+faces, every column along y one with the y-velocity, and ``∇·(vρ)`` is their
+sum. The flux through a face is its one-dimensional reconstruction times the
+velocity at the face centre, so the scheme is conservative and, for fields
+that vary in the transverse direction, second-order accurate.
 """
 
 from __future__ import annotations
@@ -19,7 +26,7 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from popocp.discretize.grid import Grid
+from popocp.discretize.grid import Grid, PlaneGrid
 from popocp.discretize.schemes import SCHEMES, transport_matrix
 from popocp.model import PopulationModel
 
@@ -32,29 +39,56 @@ class Discretization:
     """A :class:`PopulationModel` on a :class:`Grid` with a named scheme."""
 
     model: PopulationModel
-    grid: Grid
+    grid: Grid | PlaneGrid
     scheme_name: str
 
     @cached_property
     def operators(self) -> tuple[sp.csr_matrix, tuple[sp.csr_matrix, ...]]:
         """``(A_0, (B_c, ...))`` as sparse matrices of size N*M."""
-        scheme = SCHEMES[self.scheme_name]
-        identity = sp.identity(self.grid.cells, format="csr")
-        blocks = []
-        for velocity in self.model.velocities:
-            face_velocity = np.broadcast_to(
-                np.asarray(velocity(self.grid.edges), dtype=float), self.grid.edges.shape
-            )
-            blocks.append(transport_matrix(face_velocity, self.grid.dx, scheme))
+        identity = sp.identity(self.grid.size, format="csr")
+        blocks = [self._transport(velocity) for velocity in self.model.velocities]
         constant, per_control = self.model.switching_matrices()
         a0 = sp.block_diag(blocks, format="csr") + sp.kron(constant, identity, format="csr")
         controls = tuple(sp.kron(g, identity, format="csr") for g in per_control)
         return a0.tocsr(), controls
 
+    def _transport(self, velocity: tuple) -> sp.csr_matrix:
+        """Transport matrix of one state: the sum of the line transports along every axis."""
+        scheme = SCHEMES[self.scheme_name]
+        if self.grid.dimension == 1:
+            return transport_matrix(self.face_velocities(velocity)[0], self.grid.dx, scheme)
+        nx, ny = self.grid.shape
+        along_x, along_y = self.face_velocities(velocity)  # (nx + 1, ny), (nx, ny + 1)
+        rows, cols, values = [], [], []
+        for j in range(ny):  # the row of cells i * ny + j, i = 0 … nx − 1
+            line = transport_matrix(along_x[:, j], self.grid.x.dx, scheme).tocoo()
+            rows.append(line.row * ny + j)
+            cols.append(line.col * ny + j)
+            values.append(line.data)
+        for i in range(nx):  # the column of cells i * ny + j, j = 0 … ny − 1
+            line = transport_matrix(along_y[i, :], self.grid.y.dx, scheme).tocoo()
+            rows.append(i * ny + line.row)
+            cols.append(i * ny + line.col)
+            values.append(line.data)
+        size = self.grid.size
+        return sp.csr_matrix((np.concatenate(values), (np.concatenate(rows), np.concatenate(cols))), shape=(size, size))
+
+    def face_velocities(self, velocity: tuple) -> tuple[np.ndarray, ...]:
+        """The velocity component normal to every face: ``(M + 1,)`` on an interval; in the plane
+        ``(nx + 1, ny)`` on the x-faces and ``(nx, ny + 1)`` on the y-faces."""
+        if self.grid.dimension == 1:
+            edges = self.grid.edges
+            return (np.broadcast_to(np.asarray(velocity[0](edges), dtype=float), edges.shape),)
+        x, y = self.grid.x, self.grid.y
+        faces_x = np.meshgrid(x.edges, y.centers, indexing="ij")
+        faces_y = np.meshgrid(x.centers, y.edges, indexing="ij")
+        return tuple(np.broadcast_to(np.asarray(component(*faces), dtype=float), faces[0].shape)
+                     for component, faces in zip(velocity, (faces_x, faces_y)))
+
     @property
     def size(self) -> int:
         """Length N*M of the state vector."""
-        return self.model.n_states * self.grid.cells
+        return self.model.n_states * self.grid.size
 
     @cached_property
     def initial_state(self) -> np.ndarray:
@@ -67,19 +101,27 @@ class Discretization:
         return np.concatenate([self.grid.functional_weights(f) for f in self.model.weights])
 
     @cached_property
+    def max_speeds(self) -> np.ndarray:
+        """``(N, D)``: the largest |velocity component| of each state on the faces normal to each axis."""
+        return np.array([[float(np.max(np.abs(f))) for f in self.face_velocities(v)] for v in self.model.velocities])
+
+    @property
     def max_speed(self) -> float:
-        """Largest |velocity| on the faces."""
-        speeds = [np.max(np.abs(np.asarray(v(self.grid.edges), dtype=float))) for v in self.model.velocities]
-        return float(max(speeds))
+        """Largest |velocity component| on any face."""
+        return float(np.max(self.max_speeds))
 
     def rk4_steps(self, interval: float, courant: float = DEFAULT_COURANT) -> int:
-        """Number of RK4 steps per control interval for a given Courant-like number."""
-        stiffness = self.max_speed / self.grid.dx + self.model.max_exit_rate()
+        """Number of RK4 steps per control interval for a given Courant-like number.
+
+        The stiffness estimate is ``max_i Σ_axes max|v_{i,a}| / Δ_a + max exit rate``.
+        """
+        spacing = np.array([axis.dx for axis in self.grid.axes])
+        stiffness = float(np.max(self.max_speeds @ (1.0 / spacing))) + self.model.max_exit_rate()
         return max(1, math.ceil(interval * stiffness / courant - 1e-12))
 
     def mass(self, rho: np.ndarray) -> np.ndarray:
-        """Total mass ``Σ ρ dx`` over the last axis of stacked states."""
-        return np.sum(rho, axis=-1) * self.grid.dx
+        """Total mass ``Σ ρ |cell|`` over the last axis of stacked states."""
+        return np.sum(rho, axis=-1) * self.grid.cell_volume
 
     def casadi_rk4(self, interval: float, steps: int) -> ca.Function:
         """CasADi SX function ``Φ(ρ, u)``: ``steps`` RK4 steps across one interval."""
