@@ -30,6 +30,10 @@ from popocp.io import write_atomic, write_json
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 SPEC = "problems/milutinovic_lima_2006.yaml"
+PLANE_SPEC = "problems/plane_gather.yaml"
+#: The direct method's budget on a plane grid (issue: the largest grid within 10 minutes and 8 GB).
+PLANE_DIRECT_BUDGET_S = 600
+PLANE_DIRECT_MEMORY_MB = 8192
 SINGLE = ["multistart.shifts=[]"]
 
 
@@ -148,9 +152,23 @@ def montecarlo_cases(robots: int, repeats: int) -> list[dict]:
     return [{"case": f"Monte Carlo, {robots:,} robots", **repeated(job, repeats)}]
 
 
-def exponent(rows: list[dict], method: str) -> float | None:
+def plane_cases(indirect_grids: list[int], direct_grids: list[int]) -> list[dict]:
+    """plane_gather (5 states, 100 intervals): the indirect method on growing square grids, then the direct
+    method until a grid misses the budget of 10 minutes and 8 GB."""
+    rows = []
+    for method, grids in (("indirect", indirect_grids), ("direct", direct_grids)):
+        for m in grids:
+            job = {"kind": "solve", "spec": PLANE_SPEC, "settings": [f"discretization.cells={m}"], "method": method}
+            row = run_job(job, timeout=PLANE_DIRECT_BUDGET_S if method == "direct" else 3600)
+            rows.append({"case": f"plane, {method}", "grid": f"{m}×{m}", **row, "cells": m * m})
+            if method == "direct" and ("solve_s" not in row or row["peak_memory_mb"] > PLANE_DIRECT_MEMORY_MB):
+                break  # the budget is missed: larger grids will miss it too
+    return rows
+
+
+def exponent(rows: list[dict], method: str, group: str = "scaling") -> float | None:
     """Least-squares slope of log(solve time) against log(cells)."""
-    points = [(r["cells"], r["solve_s"]) for r in rows if r["case"] == f"scaling, {method}" and "solve_s" in r]
+    points = [(r["cells"], r["solve_s"]) for r in rows if r["case"] == f"{group}, {method}" and "solve_s" in r]
     if len(points) < 2:
         return None
     cells, times = np.log(np.array(points)).T
@@ -224,6 +242,35 @@ def targets(rows: list[dict], reference: float | None) -> list[str]:
     return out
 
 
+def plane_summary(rows: list[dict]) -> list[str]:
+    """The plane issue's targets: indirect on 64×64 ≤ 60 s; the direct method's largest grid; exponents."""
+    plane = [r for r in rows if r["case"].startswith("plane")]
+    if not plane:
+        return []
+    out = ["", f"Plane (`{PLANE_SPEC}`, 5 states, 100 intervals, upwind5; cells = nx·ny):"]
+    target = next((r for r in plane if r["case"] == "plane, indirect" and r.get("grid") == "64×64"), None)
+    if target and "solve_s" in target:
+        verdict = "met" if target["solve_s"] <= 60 else f"missed by {target['solve_s'] - 60:.0f} s"
+        out.append(f"- indirect on 64×64: solve {target['solve_s']:.1f} s, wall {target['wall_s']:.1f} s, "
+                   f"{target['iterations']} iterations, J^ε {target['J_eps']:.6f}, peak memory "
+                   f"{target['peak_memory_mb']:.0f} MB (target ≤ 60 s: **{verdict}**).")
+    finished = [r for r in plane if r["case"] == "plane, direct" and "solve_s" in r
+                and r["peak_memory_mb"] <= PLANE_DIRECT_MEMORY_MB]
+    missed = [r for r in plane if r["case"] == "plane, direct" and r not in finished]
+    if finished:
+        best = max(finished, key=lambda r: r["cells"])
+        out.append(f"- largest grid the direct method (reduced transcription, exact Hessian, NCG presolve) solves "
+                   f"within 10 minutes and 8 GB: **{best['grid']}** ({best['solve_s']:.0f} s, "
+                   f"{best['peak_memory_mb']:.0f} MB)"
+                   + (f"; {missed[0]['grid']} did not ({missed[0].get('error', 'over the memory limit')})." if missed
+                      else "; no larger grid was tried."))
+    for method in ("indirect", "direct"):
+        slope = exponent(rows, method, "plane")
+        if slope is not None:
+            out.append(f"- fitted exponent of solve time against cells, {method}: **{slope:.2f}**.")
+    return out
+
+
 def machine() -> dict:
     import casadi
     import scipy
@@ -260,7 +307,8 @@ def write_results(rows: list[dict], info: dict) -> None:
               "peak memory [MB] | status | repeats | commit |"),
               "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---|"]
     for r in rows:
-        deviation = (100 * (r["J"] - reference) / reference) if reference and "J" in r else None
+        paper = not r["case"].startswith("plane")  # the Richardson value is the paper problem's
+        deviation = (100 * (r["J"] - reference) / reference) if reference and "J" in r and paper else None
         lines.append(
             f"| {r['case']} | {r.get('cells', '–')} | {r.get('threads', 1)} | {fmt(r.get('wall_s'))} | "
             f"{fmt(r.get('build_s'))} | {fmt(r.get('solve_s'))} | {fmt(r.get('iterations'))} | "
@@ -285,6 +333,7 @@ def write_results(rows: list[dict], info: dict) -> None:
         if slope is not None:
             lines.append("")
             lines.append(f"Fitted exponent of solve time against cells, {method}: **{slope:.2f}** (time ∝ M^{slope:.2f}).")
+    lines += plane_summary(rows)
     for cells in sorted({r["cells"] for r in rows if r["case"].startswith("peer")}):
         peers = {r["case"]: r for r in rows if r["case"].startswith("peer") and r["cells"] == cells}
         rockit = peers.get("peer, rockit MultipleShooting (RK4, exact Hessian)")
@@ -307,7 +356,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="one repeat, small grids (checks the script)")
     parser.add_argument("--report", action="store_true", help="only rewrite RESULTS.md from results.json")
-    parser.add_argument("--cases", default="profile,Monte Carlo,paper,scaling,options,peer",
+    parser.add_argument("--cases", default="profile,Monte Carlo,paper,scaling,options,peer,plane",
                         help="comma-separated case groups (default: all)")
     args = parser.parse_args()
     if args.report:
@@ -327,7 +376,9 @@ def main() -> None:
                        ("scaling", lambda: scaling_cases([50, 100] if args.quick else [100, 128, 200, 400, 800, 1600],
                                                          repeats)),
                        ("options", lambda: option_cases(50 if args.quick else 100, 20 if args.quick else 30)),
-                       ("peer", lambda: peer_cases([20] if args.quick else [30, 50, 100], 20 if args.quick else 50))):
+                       ("peer", lambda: peer_cases([20] if args.quick else [30, 50, 100], 20 if args.quick else 50)),
+                       ("plane", lambda: plane_cases([12, 16] if args.quick else [16, 24, 32, 48, 64],
+                                                     [8] if args.quick else [8, 12, 16, 24, 32, 48, 64]))):
         if name in cases:
             print(f"benchmarks: {name} …", flush=True)
             rows += make()

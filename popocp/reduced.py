@@ -35,7 +35,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from popocp.discretize.mol import Discretization
-from popocp.kernels import CSR
+from popocp.operators import HORNER, Generator, GeneratorFamily
 
 
 @dataclass(frozen=True)
@@ -71,7 +71,7 @@ class ReducedProblem:
 
     def operator(self, u: np.ndarray, transpose: bool = False) -> sp.csr_matrix:
         """``A(u) = A_0 + Σ_c u_c B_c`` (or its transpose) for one control value ``u`` (C,)."""
-        return self._operators.at(u, transpose).to_scipy()
+        return self._operators.matrix(u, transpose)
 
     def _sweeps(self, controls: np.ndarray, adjoint: bool) -> tuple[np.ndarray, np.ndarray | None]:
         """States (and costates) at the interval boundaries for ``controls``, reusing the last ones."""
@@ -94,8 +94,8 @@ class ReducedProblem:
         return self.interval / self.steps
 
     @cached_property
-    def _operators(self) -> _AffineOperator:
-        return _AffineOperator.build(*self.discretization.operators)
+    def _operators(self) -> GeneratorFamily:
+        return GeneratorFamily.build(self.discretization, self.h)
 
     # ------------------------------------------------------------------ sweeps
     def forward(self, controls: np.ndarray, substeps: bool = False) -> np.ndarray:
@@ -108,7 +108,7 @@ class ReducedProblem:
         for u in controls:
             a = self._operators.at(u)
             for _ in range(self.steps):
-                rho = _rk4(a, rho, self.h)
+                rho = a.rk4(rho)
                 if substeps:
                     out[row] = rho
                     row += 1
@@ -127,7 +127,7 @@ class ReducedProblem:
         for k in range(self.intervals - 1, -1, -1):
             at = self._operators.at(controls[k], transpose=True)
             for _ in range(self.steps):
-                p = _rk4(at, p, self.h)
+                p = at.rk4(p)
                 if substeps:
                     out[row] = p
                     row -= 1
@@ -159,15 +159,13 @@ class ReducedProblem:
         """
         operators = self._operators
         n_states = self.discretization.model.n_states
-        switching = self.discretization.model.switching_matrices()[1]  # G_c of B_c = G_c ⊗ I (eq. (2))
         out = np.empty((self.intervals, operators.n_controls))
         for k, u in enumerate(controls):
             a, a_t = operators.at(u), operators.at(u, transpose=True)
             inner = np.zeros((n_states, n_states))
-            for x, q in zip(_chain(a, states[k], self.h, self.steps),
-                            _chain(a_t, costates[k + 1], self.h, self.steps)[::-1]):
+            for x, q in zip(_chain(a, states[k], self.steps), _chain(a_t, costates[k + 1], self.steps)[::-1]):
                 inner += _derivative_pairing(a, a_t, x, q, self.h, n_states)
-            out[k] = np.tensordot(switching, inner, axes=([1, 2], [0, 1]))
+            out[k] = np.tensordot(operators.per_control, inner, axes=([1, 2], [0, 1]))  # B_c = G_c ⊗ I
         return out
 
     def value_and_gradient(self, controls: np.ndarray) -> tuple[float, float, np.ndarray]:
@@ -196,20 +194,19 @@ class ReducedProblem:
             a = operators.at(u)
             done = l * n_controls
             block = slice(done, done + n_controls)
-            _, firsts, seconds = _rk4_derivatives(a, operators.stacked, states[l], self.h, self.steps, second=True)
+            _, firsts, seconds = _rk4_derivatives(a, states[l], self.steps, second=True)
             diagonal = np.zeros((n_controls, n_controls))
             diagonal[rows, cols] = costates[l + 1] @ seconds
             diagonal[cols, rows] = diagonal[rows, cols]
             hessian[block, block] = diagonal
             if done:
-                _, q, _ = _rk4_derivatives(operators.at(u, transpose=True), operators.stacked_transpose,
-                                           costates[l + 1], self.h, self.steps)
+                _, q, _ = _rk4_derivatives(operators.at(u, transpose=True), costates[l + 1], self.steps)
                 cross = sensitivities[:, :done].T @ q  # (done, C)
                 hessian[:done, block] = cross
                 hessian[block, :done] = cross.T
                 previous = np.ascontiguousarray(sensitivities[:, :done])
                 for _ in range(self.steps):
-                    previous = _rk4(a, previous, self.h)
+                    previous = a.rk4(previous)
                 sensitivities[:, :done] = previous
             sensitivities[:, block] = firsts
         hessian[np.diag_indices(size)] -= 2 * self.epsilon * self.interval
@@ -223,70 +220,15 @@ class ReducedProblem:
         return controls
 
 
-@dataclass(frozen=True)
-class _AffineOperator:
-    """``A(u) = A_0 + Σ_c u_c B_c`` on one common sparsity pattern, so that A(u) costs one vector sum."""
-
-    pattern: CSR
-    transpose_pattern: CSR
-    transpose_order: np.ndarray  # data of Aᵀ in its CSR order = data of A [transpose_order]
-    constant: np.ndarray
-    per_control: np.ndarray  # (C, nnz)
-    stacked: CSR  # [B_0; B_1; ...]: (C*n, n)
-    stacked_transpose: CSR  # [B_0ᵀ; B_1ᵀ; ...]
-
-    @property
-    def n_controls(self) -> int:
-        return self.per_control.shape[0]
-
-    @classmethod
-    def build(cls, constant: sp.csr_matrix, per_control: tuple[sp.csr_matrix, ...]) -> _AffineOperator:
-        pattern = CSR.of(abs(constant) + sum((abs(b) for b in per_control), sp.csr_matrix(constant.shape)))
-        n = pattern.shape[1]
-        keys = np.repeat(np.arange(pattern.shape[0]), np.diff(pattern.indptr)) * n + pattern.indices
-
-        def aligned(matrix: sp.spmatrix) -> np.ndarray:
-            coo = sp.coo_matrix(matrix)
-            out = np.zeros(keys.size)
-            np.add.at(out, np.searchsorted(keys, coo.row.astype(np.int64) * n + coo.col), coo.data)
-            return out
-
-        numbered = pattern.with_data(np.arange(1.0, keys.size + 1)).to_scipy()
-        transpose = CSR.of(numbered.T)
-        return cls(pattern, transpose.with_data(np.zeros(keys.size)), transpose.data.astype(np.int64) - 1,
-                   aligned(constant), np.array([aligned(b) for b in per_control]),
-                   CSR.of(sp.vstack(per_control)), CSR.of(sp.vstack([b.T for b in per_control])))
-
-    def at(self, u: np.ndarray, transpose: bool = False) -> CSR:
-        """``A(u)`` (or its transpose)."""
-        data = self.constant + np.asarray(u) @ self.per_control
-        if transpose:
-            return self.transpose_pattern.with_data(data[self.transpose_order])
-        return self.pattern.with_data(data)
-
-
-def _rk4(a: CSR, x: np.ndarray, h: float) -> np.ndarray:
-    """One classical RK4 step of ``x' = a x`` (``x`` a vector or a matrix of columns).
-
-    For a linear system RK4 is exactly the Taylor polynomial
-    ``T(ha) = I + ha + (ha)²/2 + (ha)³/6 + (ha)⁴/24``, evaluated here in Horner form,
-    ``y ← x + (h/j) a y`` for j = 4, 3, 2, 1.
-    """
-    y = x
-    for j in (4.0, 3.0, 2.0, 1.0):
-        y = a.scaled(h / j).multiply_add(y, np.array(x, dtype=float, order="C"))
-    return y
-
-
-def _chain(a: CSR, x: np.ndarray, h: float, steps: int) -> list[np.ndarray]:
+def _chain(a: Generator, x: np.ndarray, steps: int) -> list[np.ndarray]:
     """``[x, T x, …, T^{steps−1} x]`` with ``T = T(h a)``: the values at the start of every RK4 step."""
     out = [x]
     for _ in range(steps - 1):
-        out.append(_rk4(a, out[-1], h))
+        out.append(a.rk4(out[-1]))
     return out
 
 
-def _derivative_pairing(a: CSR, a_t: CSR, x: np.ndarray, q: np.ndarray, h: float, n_states: int) -> np.ndarray:
+def _derivative_pairing(a: Generator, a_t: Generator, x: np.ndarray, q: np.ndarray, h: float, n_states: int) -> np.ndarray:
     """``S`` (N, N) with ``qᵀ ∂T x = Σ_ab G[a, b] S[a, b]`` for every direction ``B = G ⊗ I`` of ``A``.
 
     ``T(hA) = Σ_{m≤4} (hA)^m / m!``, so ``∂T = Σ_m h^m/m! Σ_{i+j=m−1} A^j B A^i`` and
@@ -307,28 +249,28 @@ def _derivative_pairing(a: CSR, a_t: CSR, x: np.ndarray, q: np.ndarray, h: float
 
 
 def _rk4_derivatives(
-    a: CSR, stacked: CSR, x: np.ndarray, h: float, steps: int, second: bool = False
+    a: Generator, x: np.ndarray, steps: int, second: bool = False
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """``P x`` and its first (and second) derivatives in the controls, ``P = T(h A(u))^n``.
 
-    ``stacked`` is ``[B_0; …; B_{C−1}]``, the derivative of ``A`` in each control
-    (or of ``Aᵀ`` when ``a`` is a transpose). Returns ``(P x, D, S)`` with
-    ``D[:, c] = ∂_c P x`` and ``S[:, j] = ∂_c ∂_d P x`` for the pairs ``c ≤ d`` in
-    ``numpy.triu_indices`` order (None unless ``second``). The Horner form of
-    :func:`_rk4` is differentiated step by step.
+    The derivatives of ``A`` (or of ``Aᵀ`` when ``a`` is a transpose) in the
+    controls are ``a.along``. Returns ``(P x, D, S)`` with ``D[:, c] = ∂_c P x``
+    and ``S[:, j] = ∂_c ∂_d P x`` for the pairs ``c ≤ d`` in ``numpy.triu_indices``
+    order (None unless ``second``). The Horner form of :meth:`Generator.rk4` is
+    differentiated step by step.
     """
     n = x.size
-    controls = stacked.shape[0] // n
+    controls = a.directions.shape[0]
     rows, cols = np.triu_indices(controls)
     first = np.zeros((n, controls))
     both = np.zeros((n, rows.size)) if second else None
     for _ in range(steps):
         z, dz, ddz = x, first, both
-        for j in (4.0, 3.0, 2.0, 1.0):
-            c = h / j
-            b_z = (stacked @ z).reshape(controls, n).T  # B_c z
+        for j in HORNER:
+            c = a.h / j
+            b_z = a.along(z)  # (n, C): B_c z
             if second:
-                b_dz = (stacked @ dz).reshape(controls, n, controls)  # [c, :, d] = B_c dz_d
+                b_dz = a.along(dz)  # [c, :, d] = B_c dz_d
                 ddz = both + c * (a @ ddz + (b_dz[rows, :, cols] + b_dz[cols, :, rows]).T)
             dz = first + c * (a @ dz + b_z)
             z = x + c * (a @ z)

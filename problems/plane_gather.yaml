@@ -2,8 +2,9 @@
 # Robots move north, south, east or west at speed v, or stop; the controls are the
 # rates of switching *into* each behaviour, as in Milutinović & Lima's eq. (2). All
 # robots start stopped in a blob west of a wall and should end stopped in a target
-# region east of it. The wall is an obstacle: inside it every velocity is zero, so a
-# robot that runs into it is stuck there. The population must go around the wall.
+# region east of it. The wall, 4.5 < x < 5.5 from y = 3.5 up to the north edge, is an
+# obstacle: inside it every velocity is zero, so a robot that runs into it is stuck
+# there. The population must go around the wall through the gap in the south.
 name: plane_gather
 description: Five behaviours in the plane; gather a blob in a target region behind a wall.
 parameters:
@@ -11,22 +12,22 @@ parameters:
 domain:
   x: [0, 10]
   y: [0, 10]
-horizon: 14.0
+horizon: 15.0
 intervals: 100
 epsilon: 1.0e-6
 states:
   - name: north
-    velocity: [0, "0 if (4.5 < x < 5.5 and 2.5 < y < 7.5) else v"]
+    velocity: [0, "0 if (4.5 < x < 5.5 and 3.5 < y) else v"]
   - name: south
-    velocity: [0, "0 if (4.5 < x < 5.5 and 2.5 < y < 7.5) else -v"]
+    velocity: [0, "0 if (4.5 < x < 5.5 and 3.5 < y) else -v"]
   - name: east
-    velocity: ["0 if (4.5 < x < 5.5 and 2.5 < y < 7.5) else v", 0]
+    velocity: ["0 if (4.5 < x < 5.5 and 3.5 < y) else v", 0]
   - name: west
-    velocity: ["0 if (4.5 < x < 5.5 and 2.5 < y < 7.5) else -v", 0]
+    velocity: ["0 if (4.5 < x < 5.5 and 3.5 < y) else -v", 0]
   - name: stop
     velocity: [0, 0]
-    initial: exp(-((x - 2)**2 + (y - 5)**2) / 0.5) / (0.5 * pi)     # blob at (2, 5), σ = 0.5
-    weight: exp(-((x - 8)**2 + (y - 5)**2) / 1.0) / (1.0 * pi)      # target at (8, 5), σ ≈ 0.71, normalised
+    initial: exp(-((x - 2)**2 + (y - 6)**2) / 0.5) / (0.5 * pi)     # blob at (2, 6), σ = 0.5
+    weight: exp(-((x - 8)**2 + (y - 6)**2) / 1.0) / (1.0 * pi)      # target at (8, 6), σ ≈ 0.71, normalised
 controls:       # u_i: rate of switching into behaviour i, from every other behaviour
   - {name: u_north, min: 0, max: 1, guess: 0.2}
   - {name: u_south, min: 0, max: 1, guess: 0.2}
@@ -60,3 +61,6 @@ discretization:
   fine_factor: 2  # J_fine on 128 × 128
 transcription:
   method: reduced
+solver:
+  ncg:
+    ftol: 1.0e-9  # J^ε to about 8 digits; the default 1e-12 adds ~30 iterations that change J by < 1e-7

@@ -107,3 +107,32 @@ def test_inflow_boundary_faces_carry_no_flux():
             assert np.all(column_sums <= 1e-12), (scheme.name, sign, column_sums)
             inflow_side = column_sums[:3] if sign > 0 else column_sums[-3:]
             np.testing.assert_allclose(inflow_side, 0.0, atol=1e-12)
+
+
+def test_faces_next_to_a_stagnation_use_first_order_upwind():
+    """Robots that run into an obstacle (zero velocity beyond x = 2) pile up there without undershoot.
+
+    A face whose stencil reaches a face of zero velocity takes the first-order upwind value,
+    so the cells upstream of the pile never see it; elsewhere the high-order stencil is kept.
+    """
+    from popocp.discretize.schemes import SCHEMES, transport_matrix
+
+    cells, dx = 40, 0.1
+    faces = np.arange(cells + 1) * dx
+    velocity = np.where(faces < 2.0, 1.0, 0.0)  # faces 0..19 move right, face 20 on stops
+    scheme = SCHEMES["upwind5"]
+    matrix = transport_matrix(velocity, dx, scheme).toarray()
+    # faces 18 and 19 reach face 20 (their stencils span faces f−3 … f+2): first order; cells 18, 19 see only them
+    first_order = transport_matrix(velocity, dx, SCHEMES["upwind1"]).toarray()
+    np.testing.assert_allclose(matrix[18:], first_order[18:], atol=1e-14)
+    assert np.any(np.abs(matrix[17] - first_order[17]) > 1)  # face 17 is still fifth-order
+    uniform = transport_matrix(np.ones(cells + 1), dx, scheme).toarray()
+    np.testing.assert_allclose(matrix[4:17], uniform[4:17], atol=1e-14)
+    # a blob driven into the pile stays non-negative (upwind1 is monotone there, upwind5 smooth upstream)
+    rho = np.exp(-((np.arange(cells) + 0.5) * dx - 1.0) ** 2 / 0.02)
+    step = 0.02
+    for _ in range(200):
+        rho = rho + step * matrix @ rho + step**2 / 2 * matrix @ (matrix @ rho) \
+            + step**3 / 6 * matrix @ (matrix @ (matrix @ rho)) + step**4 / 24 * matrix @ (matrix @ (matrix @ (matrix @ rho)))
+    assert rho.min() > -1e-6 * rho.max()
+    assert rho[19] * dx == pytest.approx(np.sqrt(0.02 * np.pi), rel=1e-3)  # all the mass sits in the pile, cell 19

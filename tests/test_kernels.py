@@ -1,11 +1,15 @@
 """The direct sparse kernels against scipy's own products."""
 
+import math
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
 
 from popocp.kernels import CSR
-from popocp.reduced import _AffineOperator
+from popocp.operators import GeneratorFamily
+
+from .conftest import two_state_problem
 
 
 @pytest.mark.parametrize("columns", [None, 1, 7])
@@ -28,12 +32,24 @@ def test_non_contiguous_operand_and_shape_errors():
         CSR.of(matrix) @ np.ones(9)
 
 
-def test_affine_operator_and_its_transpose():
-    rng = np.random.default_rng(6)
-    constant = sp.random(25, 25, density=0.15, random_state=7, format="csr")
-    per_control = tuple(sp.random(25, 25, density=0.1, random_state=s, format="csr") for s in (8, 9))
-    operator = _AffineOperator.build(constant, per_control)
-    u = rng.uniform(size=2)
-    expected = (constant + u[0] * per_control[0] + u[1] * per_control[1]).toarray()
-    np.testing.assert_allclose(operator.at(u).to_scipy().toarray(), expected, rtol=1e-14, atol=1e-15)
-    np.testing.assert_allclose(operator.at(u, transpose=True).to_scipy().toarray(), expected.T, rtol=1e-14, atol=1e-15)
+def test_generator_against_the_assembled_matrix():
+    """A(u) x, A(u)ᵀ x, B_c x and the RK4 step against scipy and the dense Taylor polynomial."""
+    problem = two_state_problem(cells=12, intervals=4)
+    disc = problem.discretize()
+    h = 0.07
+    family = GeneratorFamily.build(disc, h)
+    u = np.array([0.3, 0.8])
+    a0, per_control = disc.operators
+    dense = (a0 + u[0] * per_control[0] + u[1] * per_control[1]).toarray()
+    rng = np.random.default_rng(7)
+    x, block = rng.normal(size=dense.shape[0]), rng.normal(size=(dense.shape[0], 3))
+    for transpose, matrix in ((False, dense), (True, dense.T)):
+        generator = family.at(u, transpose)
+        np.testing.assert_allclose(generator @ x, matrix @ x, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(generator @ block, matrix @ block, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(family.matrix(u, transpose).toarray(), matrix, rtol=1e-14, atol=1e-14)
+        taylor = sum(np.linalg.matrix_power(h * matrix, m) / math.factorial(m) for m in range(5))
+        np.testing.assert_allclose(generator.rk4(block), taylor @ block, rtol=1e-12, atol=1e-13)
+        directions = [b.toarray().T if transpose else b.toarray() for b in per_control]
+        np.testing.assert_allclose(generator.along(x), np.array([d @ x for d in directions]).T, atol=1e-14)
+        np.testing.assert_allclose(generator.along(block), np.array([d @ block for d in directions]), atol=1e-14)

@@ -46,11 +46,15 @@ class Discretization:
     def operators(self) -> tuple[sp.csr_matrix, tuple[sp.csr_matrix, ...]]:
         """``(A_0, (B_c, ...))`` as sparse matrices of size N*M."""
         identity = sp.identity(self.grid.size, format="csr")
-        blocks = [self._transport(velocity) for velocity in self.model.velocities]
         constant, per_control = self.model.switching_matrices()
-        a0 = sp.block_diag(blocks, format="csr") + sp.kron(constant, identity, format="csr")
+        a0 = self.transport + sp.kron(constant, identity, format="csr")
         controls = tuple(sp.kron(g, identity, format="csr") for g in per_control)
         return a0.tocsr(), controls
+
+    @cached_property
+    def transport(self) -> sp.csr_matrix:
+        """The transport part of ``A_0``: block-diagonal, one block per state (size N*M)."""
+        return sp.block_diag([self._transport(velocity) for velocity in self.model.velocities], format="csr")
 
     def _transport(self, velocity: tuple) -> sp.csr_matrix:
         """Transport matrix of one state: the sum of the line transports along every axis."""

@@ -9,6 +9,13 @@ zero-inflow boundary of eq. (13)), so an inflow boundary face carries no flux;
 an outflow boundary face takes the first-order upwind value, so that mass only
 ever leaves there. Mass that flows out is reported.
 
+The high-order stencil is used only where the flow is uniform in direction:
+a face whose stencil reaches a face with zero velocity or the opposite sign
+(a stagnation point, the edge of an obstacle inside which robots stop) takes
+the first-order upwind value instead. Robots that run into an obstacle pile up
+in its first cell; reconstructing a face value across that pile would drain
+the cells upstream of it below zero.
+
 A scheme is one :class:`Scheme` entry in :data:`SCHEMES`; adding one is
 adding its stencil.
 """
@@ -84,14 +91,19 @@ def transport_matrix(face_velocity: np.ndarray, dx: float, scheme: Scheme) -> sp
         cells next to an outflow boundary face, whose sums are negative.
     """
     cells = face_velocity.size - 1
+    low, high = min(scheme.stencil), max(scheme.stencil)
+    direction = np.sign(face_velocity)
     # flux[f] = sum over (cell, coefficient) of face f; faces 0..cells
     rows, cols, vals = [], [], []
     for face, velocity in enumerate(face_velocity):
         if velocity == 0.0 or (face == 0 and velocity > 0) or (face == cells and velocity < 0):
             continue  # no flow, or an inflow boundary face: zero inflow (eq. (13)) means zero flux
+        # The faces around the stencil's cells: cells face-1+low … face-1+high (v > 0) or face-high … face-low.
+        first, last = (face - 1 + low, face + high) if velocity > 0 else (face - high, face - low + 1)
+        uniform = np.all(direction[max(first, 0):min(last, cells) + 1] == np.sign(velocity))
         # An outflow boundary face has no downwind data: first-order upwind there keeps the outflux v ρ ≥ 0.
-        outflow = face in (0, cells)
-        for offset, coefficient in ({0: 1.0} if outflow else scheme.stencil).items():
+        first_order = face in (0, cells) or not uniform
+        for offset, coefficient in ({0: 1.0} if first_order else scheme.stencil).items():
             cell = face - 1 + offset if velocity > 0 else face - offset
             if not 0 <= cell < cells:
                 continue  # zero density outside the domain
