@@ -1,22 +1,32 @@
 """Animation of the densities over time: the paper's Figs. 4-5 as a movie.
 
-pyplot is imported only inside :func:`animate`, so importing popocp stays light.
+On an interval every state is a curve; in the plane a heatmap (see
+:func:`popocp.plots.plane_heatmap`). pyplot is imported only inside
+:func:`animate`, so importing popocp stays light.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from popocp import plots
+
 if TYPE_CHECKING:
     from matplotlib.animation import FuncAnimation
+    from matplotlib.artist import Artist
+    from matplotlib.figure import Figure
 
     from popocp.result import Result
 
-#: A state whose density never exceeds this (in absolute value) counts as empty and is not shown by default.
-EMPTY_DENSITY = 1e-9
+#: Heatmap panels per row of an animation in the plane.
+PLANE_COLUMNS = 3
+
+#: What a frame function returns: the artists it changed.
+Update = Callable[[int], tuple["Artist", ...]]
 
 
 def shown_states(result: Result, states: Sequence[str | int] | None = None) -> list[int]:
@@ -28,7 +38,7 @@ def shown_states(result: Result, states: Sequence[str | int] | None = None) -> l
         A solved problem.
     states
         State names or indices; ``None`` selects every state whose density is
-        not identically zero (above :data:`EMPTY_DENSITY` at some time).
+        not identically zero (above :data:`popocp.plots.EMPTY_DENSITY` at some time).
 
     Returns
     -------
@@ -42,7 +52,7 @@ def shown_states(result: Result, states: Sequence[str | int] | None = None) -> l
     """
     names = result.problem.state_names
     if states is None:
-        chosen = [i for i in range(len(names)) if np.max(np.abs(result.rho[i])) > EMPTY_DENSITY]
+        chosen = plots.states_with_mass(result)
     else:
         chosen = []
         for item in states:
@@ -63,9 +73,17 @@ def shown_states(result: Result, states: Sequence[str | int] | None = None) -> l
 def animate(result: Result, interval_ms: int = 80, states: Sequence[str | int] | None = None) -> FuncAnimation:
     """Animate the density of each state over the interval-boundary times ``result.t``.
 
-    One panel per state shows its cell averages ``result.rho[i, k]`` against
-    the cell centres ``result.x``, with the state's terminal weight as a dashed
-    line where it is non-zero; the title shows the current time.
+    On an interval one panel per state shows its cell averages
+    ``result.rho[i, k]`` against the cell centres ``result.x``, with the
+    state's terminal weight as a dashed line where it is non-zero; the title
+    shows the current time.
+
+    In the plane one heatmap panel per state (up to :data:`PLANE_COLUMNS` in a
+    row) shows its cell averages ``result.density(i, k)`` with x to the right
+    and y up, on one colour scale over the whole horizon (with a colour bar);
+    the state's terminal weight is drawn as contour lines and the obstacle
+    (:func:`popocp.plots.obstacle_mask`) in grey; the figure title shows the
+    current time.
 
     Parameters
     ----------
@@ -74,7 +92,8 @@ def animate(result: Result, interval_ms: int = 80, states: Sequence[str | int] |
     interval_ms
         Delay between frames in milliseconds.
     states
-        State names or indices to show; default: every state with non-zero density.
+        State names or indices to show; default: every state with non-zero
+        density, in both dimensions.
 
     Returns
     -------
@@ -89,10 +108,22 @@ def animate(result: Result, interval_ms: int = 80, states: Sequence[str | int] |
     >>> from IPython.display import HTML                 # doctest: +SKIP
     >>> HTML(anim.to_jshtml())                           # doctest: +SKIP
     """
-    import matplotlib.pyplot as plt
     from matplotlib.animation import FuncAnimation
 
     indices = shown_states(result, states)
+    movie = _plane_movie if result.problem.dimension == 2 else _line_movie
+    figure, update = movie(result, indices)
+
+    def init():
+        return update(0)
+
+    return FuncAnimation(figure, update, frames=len(result.t), init_func=init, interval=interval_ms, blit=False)
+
+
+def _line_movie(result: Result, indices: list[int]) -> tuple[Figure, Update]:
+    """The figure and frame function of an animation on an interval: one curve panel per state."""
+    import matplotlib.pyplot as plt
+
     names = result.problem.state_names
     figure, axes = plt.subplots(len(indices), 1, sharex=True, figsize=(7, 2.0 * len(indices) + 0.8),
                                 constrained_layout=True, squeeze=False)
@@ -121,7 +152,38 @@ def animate(result: Result, interval_ms: int = 80, states: Sequence[str | int] |
         title.set_text(f"{result.problem.name}: t = {result.t[frame]:.2f} h")
         return (*lines, title)
 
-    def init():
-        return update(0)
+    return figure, update
 
-    return FuncAnimation(figure, update, frames=len(result.t), init_func=init, interval=interval_ms, blit=False)
+
+def _plane_movie(result: Result, indices: list[int]) -> tuple[Figure, Update]:
+    """The figure and frame function of an animation in the plane: one heatmap panel per state."""
+    import matplotlib.pyplot as plt
+
+    problem = result.problem
+    columns = min(len(indices), PLANE_COLUMNS)
+    rows = math.ceil(len(indices) / columns)
+    _, height = plots.panel_size(problem)
+    figure, axes = plt.subplots(rows, columns, squeeze=False, constrained_layout=True,
+                                figsize=((plots.PANEL_WIDTH + 0.9) * columns + 0.4, height * rows + 0.6))
+    for ax in axes.flat[len(indices):]:
+        figure.delaxes(ax)
+    mask = plots.obstacle_mask(problem)
+    images = []
+    for ax, i in zip(axes.flat, indices):
+        image = plots.plane_heatmap(ax, problem, result.density(i, 0), plots.colour_scale(result.rho[i]),
+                                    plots.weight_samples(problem, i), mask)
+        figure.colorbar(image, ax=ax, shrink=0.9)
+        ax.set_title(f"ρ ({problem.state_names[i]})", fontsize="medium")
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
+        images.append(image)
+    title = figure.suptitle("", fontsize="medium")
+    legend = plots.plane_legend(problem, mask)
+
+    def update(frame: int):
+        for image, i in zip(images, indices):
+            image.set_data(result.density(i, frame).T)
+        title.set_text(f"{problem.name}: t = {result.t[frame]:.2f} h\n{legend}")
+        return (*images, title)
+
+    return figure, update
