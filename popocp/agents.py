@@ -1,57 +1,121 @@
 """Monte Carlo of individual robots: the stochastic hybrid automaton of the paper's Fig. 1(b).
 
-Every robot has a discrete state q and a position x. Within a control
-interval the jump rates are constant, so the time to the next jump out of q
-is exponential with rate ``λ_q(u) = Σ_j rate(q → j)``, and the new state is j
-with probability ``rate(q → j)/λ_q`` (the columns of eq. (2)). Between jumps a
-robot moves with its state's velocity. With velocities that are constant in
-each state this is simulated *exactly*: no time step, only exponential
-waiting times. Velocities that vary in x need an ODE solve between jumps; then
-the user chooses the step (``dt``) of the RK4 integration of dx/dt = v_q(x).
+Every robot has a discrete state q and a position p in the operating space,
+the interval X = [a, b] or the rectangle X = [x0, x1] × [y0, y1]. Within a
+control interval the jump rates are constant, so the time to the next jump
+out of q is exponential with rate ``λ_q(u) = Σ_j rate(q → j)``, and the new
+state is j with probability ``rate(q → j)/λ_q`` (the columns of eq. (2)).
+Between jumps a robot moves with its state's velocity v_q(p). When every
+component of every state's velocity is constant this is simulated *exactly*:
+no time step, only exponential waiting times and straight moves. Velocities
+that vary with the position need an ODE solve between jumps; then the user
+chooses the step (``dt``) of the RK4 integration of dp/dt = v_q(p).
 
-A robot that crosses the boundary of the domain is removed, as the zero-inflow
-boundary of eq. (13) removes its mass from the PDE, and is counted as lost.
+A robot that leaves the domain is removed, as the zero-inflow boundary of
+eq. (13) removes its mass from the PDE, and is counted as lost. A straight
+move is checked at its end (the domain is convex, so a segment with both ends
+inside stays inside); an RK4 move after every step, so that a curved path
+that leaves the domain does not come back.
+
 Initial states and positions are drawn from the initial densities (eq. (8)):
-state and cell from the cell masses on a grid of ``SAMPLING_CELLS`` cells,
-then uniformly inside the cell.
+state and cell from the cell masses on a fine sampling grid (``SAMPLING_CELLS``
+cells on an interval, ``PLANE_SAMPLING_CELLS`` per axis in the plane), then
+uniformly inside the cell.
 
-The empirical J is the mean of ``w_{q_T}(x_T)`` over all robots (lost ones
-contribute 0), with normal-approximation confidence intervals.
+The empirical J is the mean of ``w_{q_T}(p_T)`` over all robots (lost ones
+contribute 0), with normal-approximation confidence intervals. Snapshots
+compare histograms of every state's robots (on intervals, or rectangles in
+the plane) with the PDE density of the fine grid averaged over the same bins.
 """
 
 from __future__ import annotations
 
+import functools
+import math
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from statistics import NormalDist
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from popocp.discretize.grid import Grid
+from popocp.discretize.grid import Grid, PlaneGrid
 from popocp.result import SNAPSHOT_FRACTIONS, Result
 from popocp.solve import evaluate, reduced_problem
 from popocp.spec import Problem
 
-#: Cells of the grid the initial positions are sampled from.
+#: Cells of the grid the initial positions are sampled from, on an interval.
 SAMPLING_CELLS = 100_000
+
+#: Cells per axis of the grid the initial positions are sampled from, in the plane.
+PLANE_SAMPLING_CELLS = 512
+
+#: Columns of the plane's sampling grid whose cell averages are computed at once (bounds the memory).
+SAMPLING_STRIP = 32
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
+    from popocp.expr import Expression
+    from popocp.reduced import ReducedProblem
+
+#: Velocity field of one state: ``(m, D)`` positions → ``(m, D)`` velocities.
+_Field = Callable[[np.ndarray], np.ndarray]
+
 
 @dataclass(frozen=True)
 class Snapshot:
-    """Histograms of the robots against the PDE density at one time."""
+    """Histograms of the robots against the PDE density at one time.
+
+    Attributes
+    ----------
+    t
+        Time of the snapshot.
+    histogram
+        Robots of each state per bin, divided by the bin's length (interval) or
+        area (plane) and by the number of robots: ``(N, bins)`` on an interval,
+        ``(N, bins_x, bins_y)`` in the plane (``histogram[i, a, b]`` is the bin
+        ``[x_a, x_{a+1}] × [y_b, y_{b+1}]``).
+    density
+        The PDE density of the fine grid averaged over the same bins, same shape.
+    l1
+        ``(N,)``: ∫ |histogram − density| over the domain, per state.
+    """
 
     t: float
-    histogram: np.ndarray  # (N, bins) robots per unit length / robots
-    density: np.ndarray  # (N, bins) PDE density averaged over the bins (fine grid)
-    l1: np.ndarray  # (N,) ∫ |histogram − density| dx per state
+    histogram: np.ndarray
+    density: np.ndarray
+    l1: np.ndarray
 
 
 @dataclass(frozen=True)
 class AgentSimulation:
-    """Outcome of a Monte Carlo run."""
+    """Outcome of a Monte Carlo run.
+
+    Attributes
+    ----------
+    problem, robots, seed
+        What was simulated: the problem, the number of robots and the seed.
+    J_mc, standard_error
+        Mean terminal weight of the robots and its standard error.
+    J, J_fine
+        J of the same controls from the PDE on the spec's grid and on the grid
+        ``fine_factor`` times finer per axis (``fine_cells`` cells in all).
+    lost
+        Robots that left the domain.
+    bin_edges
+        Edges of the snapshot bins: an array on an interval, ``(x_edges, y_edges)`` in the plane.
+    snapshots
+        Histograms against the PDE at the snapshot times (see :class:`Snapshot`).
+    exact, dt
+        Whether the run was exact (constant velocities), else the RK4 step.
+    final_states
+        ``(robots,)`` final state index of every robot, −1 for a lost one.
+    final_positions
+        Final positions: ``(robots,)`` on an interval, ``(robots, 2)`` in the
+        plane (a lost robot is where it was found outside the domain).
+    """
 
     problem: Problem
     robots: int
@@ -62,7 +126,7 @@ class AgentSimulation:
     J_fine: float
     fine_cells: int
     lost: int
-    bin_edges: np.ndarray
+    bin_edges: np.ndarray | tuple[np.ndarray, np.ndarray]
     snapshots: tuple[Snapshot, ...]
     wall_time_s: float
     exact: bool
@@ -99,7 +163,7 @@ class AgentSimulation:
             f"robots       {self.robots:,} (seed {self.seed}, {'exact' if self.exact else f'RK4 dt = {self.dt}'})",
             (f"J (robots)   {self.J_mc:.6f} ± {1.96 * self.standard_error:.6f}  (95%: [{low:.6f}, {high:.6f}], "
             f"99%: [{low99:.6f}, {high99:.6f}])"),
-            (f"J (PDE)      {self.J:.6f} on the solve grid, J_fine {self.J_fine:.6f} ({self.fine_cells} cells)"
+            (f"J (PDE)      {self.J:.6f} on the solve grid, J_fine {self.J_fine:.6f} ({self._fine_grid} cells)"
             f" {'inside' if low99 <= self.J_fine <= high99 else 'OUTSIDE'} the 99% interval"),
             f"lost         {self.lost} robots left the domain ({self.lost / self.robots:.2e})",
             f"wall time    {self.wall_time_s:.2f} s",
@@ -109,11 +173,31 @@ class AgentSimulation:
         ]
         return "\n".join(lines)
 
+    @property
+    def _fine_grid(self) -> str:
+        """The fine grid's cells per axis, e.g. ``800`` or ``128×128``."""
+        return "×".join(map(str, self.problem.refined_shape(self.problem.fine_factor)))
+
     def plot(self) -> Figure:
-        """Histograms over the PDE density at the snapshot times (like the paper's Figs. 4-5)."""
+        """Histograms against the PDE density at the snapshot times (like the paper's Figs. 4-5).
+
+        On an interval, one panel per state with the histograms (filled) over
+        the PDE densities (lines). In the plane, one row per snapshot time and,
+        for every state, the histogram and the PDE density side by side as
+        heatmaps on one colour scale per state.
+        """
+        return self._plot_line() if self.problem.dimension == 1 else self._plot_plane()
+
+    def _shown_states(self) -> list[int]:
+        """The states with PDE mass at some snapshot (all of them if none has any)."""
+        n_states = len(self.problem.states)
+        shown = [i for i in range(n_states) if any(np.any(s.density[i] > 1e-9) for s in self.snapshots)]
+        return shown or list(range(n_states))
+
+    def _plot_line(self) -> Figure:
         import matplotlib.pyplot as plt
 
-        shown = [i for i in range(len(self.problem.states)) if any(np.any(s.density[i] > 1e-9) for s in self.snapshots)]
+        shown = self._shown_states()
         figure, axes = plt.subplots(len(shown), 1, sharex=True, figsize=(7, 2.3 * len(shown) + 0.6),
                                     constrained_layout=True)
         for ax, i in zip(np.atleast_1d(axes), shown):
@@ -127,6 +211,33 @@ class AgentSimulation:
         np.atleast_1d(axes)[-1].set_xlabel("x")
         return figure
 
+    def _plot_plane(self) -> Figure:
+        import matplotlib.pyplot as plt
+
+        shown, names = self._shown_states(), self.problem.state_names
+        (x0, x1), (y0, y1) = self.problem.domain
+        width = 1.7
+        figure, axes = plt.subplots(len(self.snapshots), 2 * len(shown), sharex=True, sharey=True, squeeze=False,
+                                    figsize=(2 * len(shown) * width + 1.2 * len(shown),
+                                             len(self.snapshots) * width * (y1 - y0) / (x1 - x0) + 0.9),
+                                    constrained_layout=True)
+        for column, i in enumerate(shown):
+            pair = axes[:, 2 * column:2 * column + 2]
+            top = max(max(float(s.histogram[i].max()), float(s.density[i].max())) for s in self.snapshots) or 1.0
+            for row, snap in enumerate(self.snapshots):
+                for ax, values in zip(pair[row], (snap.histogram[i], snap.density[i])):
+                    mesh = ax.pcolormesh(*self.bin_edges, values.T, vmin=0.0, vmax=top, cmap="viridis")
+                    ax.set_aspect("equal")
+            pair[0, 0].set_title(f"{names[i]}: robots", fontsize="small")
+            pair[0, 1].set_title(f"{names[i]}: PDE", fontsize="small")
+            figure.colorbar(mesh, ax=pair, shrink=0.6, label=f"ρ ({names[i]})")
+        for row, snap in enumerate(self.snapshots):
+            axes[row, 0].set_ylabel(f"t = {snap.t:.2f} h\ny")
+        for ax in axes[-1]:
+            ax.set_xlabel("x")
+        figure.suptitle(f"{self.robots:,} robots against the PDE on {self._fine_grid} cells", fontsize="small")
+        return figure
+
 
 def simulate(
     source: Result | Problem,
@@ -134,7 +245,7 @@ def simulate(
     robots: int = 100_000,
     seed: int = 0,
     dt: float | None = None,
-    bins: int | None = None,
+    bins: int | Sequence[int] | None = None,
 ) -> AgentSimulation:
     """Simulate individual robots under a piecewise-constant control.
 
@@ -149,16 +260,21 @@ def simulate(
     seed
         Seed of :func:`numpy.random.default_rng`; the run is reproducible from it.
     dt
-        RK4 step for positions when a velocity depends on x (required then; unused otherwise).
+        RK4 step for positions when a velocity depends on the position (required then; unused otherwise).
     bins
-        Histogram bins (default: the problem's cell count).
+        Histogram bins per axis: one count (the same on every axis) or, in the
+        plane, a pair ``(bins_x, bins_y)``. Default: the spec's grid.
 
     Returns
     -------
     AgentSimulation
-    """
-    import time
 
+    Raises
+    ------
+    ValueError
+        Without controls, for fewer than one robot, bad ``bins``, or a missing
+        (or non-positive, non-finite) ``dt`` when a velocity varies in space.
+    """
     clock = time.perf_counter()
     problem, controls = (source.problem, source.controls) if isinstance(source, Result) else (source, controls)
     if controls is None:
@@ -166,65 +282,114 @@ def simulate(
     if robots < 1:
         raise ValueError(f"robots must be positive (got {robots})")
     controls = np.asarray(controls, dtype=float)
-    velocities, exact = _velocities(problem)
-    if not exact and (dt is None or dt <= 0):
-        raise ValueError("a velocity depends on x: choose the RK4 step for the positions with dt > 0")
+    motion = _motion(problem, dt)
+    edges = _bin_edges(problem, bins)
     rng = np.random.default_rng(seed)
-    state, x = _initial(problem, robots, rng)
+    state, positions = _initial(problem, robots, rng)
+    coordinates = list(positions.T)  # views: one array per axis
     alive = np.ones(robots, dtype=bool)
-    bins = bins or problem.cells
-    edges = np.linspace(problem.lower, problem.upper, bins + 1)
     fine = reduced_problem(problem, cells=problem.refined_shape(problem.fine_factor))
     fine_states = fine.forward(controls)
     snapshot_index = sorted({round(f * problem.intervals) for f in SNAPSHOT_FRACTIONS})
     snapshots = []
     for k, u in enumerate(controls):
         rates = problem.model.switching_matrix(u)  # F_u(u) of eq. (2); rates[i, j] = rate(j → i)
-        _advance(state, x, alive, rates, velocities, problem, rng, exact, dt)
+        _advance(state, coordinates, alive, rates, motion, problem, rng)
         if k + 1 in snapshot_index:
-            snapshots.append(_snapshot((k + 1) * problem.interval, state, x, alive, edges, fine, fine_states[k + 1],
-                                       robots))
-    weights = np.zeros(robots)
-    for i, s in enumerate(problem.states):
-        mine = alive & (state == i)
-        weights[mine] = s.weight(x=x[mine])
+            snapshots.append(_snapshot((k + 1) * problem.interval, state, coordinates, alive, edges, fine,
+                                       fine_states[k + 1], robots))
+    values = _terminal_values(problem, state, coordinates, alive)
     coarse = evaluate(reduced_problem(problem), controls)
     return AgentSimulation(
         problem=problem, robots=robots, seed=seed,
-        J_mc=float(weights.mean()), standard_error=float(weights.std(ddof=1) / np.sqrt(robots)) if robots > 1 else 0.0,
+        J_mc=float(values.mean()), standard_error=float(values.std(ddof=1) / np.sqrt(robots)) if robots > 1 else 0.0,
         J=coarse.J, J_fine=fine.terminal_value(fine_states), fine_cells=fine.discretization.grid.size,
-        lost=int(robots - alive.sum()), bin_edges=edges, snapshots=tuple(snapshots),
-        wall_time_s=time.perf_counter() - clock, exact=exact, dt=None if exact else dt,
-        final_states=np.where(alive, state, -1), final_positions=x,
+        lost=int(robots - alive.sum()), bin_edges=edges[0] if problem.dimension == 1 else edges,
+        snapshots=tuple(snapshots), wall_time_s=time.perf_counter() - clock, exact=motion.exact, dt=motion.dt,
+        final_states=np.where(alive, state, -1), final_positions=positions[:, 0] if problem.dimension == 1 else positions,
     )
 
 
-def _velocities(problem: Problem) -> tuple[list, bool]:
-    """Per-state velocity: a float when constant (exact simulation), else the expression."""
-    out, exact = [], True
-    for s in problem.states:
-        (velocity,) = s.velocity
-        if velocity.is_constant():
-            out.append(float(velocity(x=np.zeros(1))[0]))
-        else:
-            out.append(velocity)
-            exact = False
-    return out, exact
+@dataclass(frozen=True)
+class _Motion:
+    """How robots move between jumps: straight at constant speeds (exact), or by RK4 with step ``dt``."""
+
+    speeds: tuple[np.ndarray, ...] | None = None  # per axis, the (N,) speeds of the states, when all are constant
+    fields: tuple[_Field, ...] = ()  # per state, otherwise
+    dt: float | None = None
+
+    @property
+    def exact(self) -> bool:
+        """Whether the moves are exact (every velocity is constant)."""
+        return self.speeds is not None
+
+    def move(self, start: list[np.ndarray], q: np.ndarray, duration: np.ndarray,
+             domain: tuple[tuple[float, float], ...]) -> list[np.ndarray]:
+        """Positions (one array per axis) of robots in states ``q`` after moving for ``duration`` from ``start``."""
+        if self.speeds is not None:
+            return [p + speed[q] * duration for p, speed in zip(start, self.speeds)]
+        return list(_rk4(np.stack(start, axis=1), q, duration, self.fields, self.dt, domain).T)
+
+
+def _motion(problem: Problem, dt: float | None) -> _Motion:
+    """Exact moves when every velocity component is constant, else RK4 with the (checked) step ``dt``."""
+    if all(component.is_constant() for s in problem.states for component in s.velocity):
+        return _Motion(speeds=tuple(np.array([float(s.velocity[a]()) for s in problem.states])
+                                    for a in range(problem.dimension)))
+    if dt is None or not (math.isfinite(dt) and dt > 0):
+        where = "x" if problem.dimension == 1 else "the position"
+        raise ValueError(f"a velocity depends on {where}: choose the RK4 step for the positions with dt > 0 "
+                         f"(got {dt})")
+    return _Motion(fields=tuple(_field(velocity) for velocity in problem.model.velocities), dt=float(dt))
+
+
+def _field(velocity: tuple[Callable[..., np.ndarray], ...]) -> _Field:
+    """The velocity of one state as a function of ``(m, D)`` positions."""
+    return lambda points: np.stack([component(*points.T) for component in velocity], axis=1)
+
+
+def _bin_edges(problem: Problem, bins: int | Sequence[int] | None) -> tuple[np.ndarray, ...]:
+    """Edges of the histogram bins along every axis (default: the spec's grid)."""
+    if bins is None:
+        counts = problem.grid_shape
+    else:
+        counts = (bins,) * problem.dimension if isinstance(bins, (int, np.integer)) else tuple(np.atleast_1d(bins))
+        if len(counts) != problem.dimension or not all(
+                isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= 1 for n in counts):
+            pair = " or a pair of them" if problem.dimension == 2 else ""
+            raise ValueError(f"bins must be a positive integer{pair} (got {bins!r})")
+    return tuple(np.linspace(low, high, int(n) + 1) for (low, high), n in zip(problem.domain, counts))
 
 
 def _initial(problem: Problem, robots: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    grid = Grid(problem.lower, problem.upper, SAMPLING_CELLS)
-    masses = np.concatenate([np.clip(grid.cell_averages(f), 0, None) for f in problem.model.initial_densities])
+    """States ``(robots,)`` and positions ``(robots, D)`` drawn from the initial densities."""
+    grid = problem.grid(SAMPLING_CELLS if problem.dimension == 1 else PLANE_SAMPLING_CELLS)
+    masses = np.concatenate([_sampling_masses(grid, s.initial, density)
+                             for s, density in zip(problem.states, problem.model.initial_densities)])
     cdf = np.cumsum(masses)
     picks = np.searchsorted(cdf, rng.random(robots) * cdf[-1], side="right")
     picks = np.minimum(picks, cdf.size - 1)
-    state, cell = np.divmod(picks, SAMPLING_CELLS)
-    x = grid.edges[cell] + grid.dx * rng.random(robots)
-    return state.astype(np.int64), x
+    state, cell = np.divmod(picks, grid.size)
+    corner = np.stack([axis.edges[i] for axis, i in zip(grid.axes, np.unravel_index(cell, grid.shape))], axis=1)
+    spacing = np.array([axis.dx for axis in grid.axes])
+    return state.astype(np.int64), corner + spacing * rng.random((robots, problem.dimension))
 
 
-def _advance(state, x, alive, rates, velocities, problem, rng, exact, dt) -> None:
-    """Move every living robot through one control interval with constant jump rates."""
+def _sampling_masses(grid: Grid | PlaneGrid, initial: Expression, density: Callable[..., np.ndarray]) -> np.ndarray:
+    """Cell averages (clipped at 0) of one state's initial density on the sampling grid, in cell order."""
+    if initial.is_constant():
+        return np.full(grid.size, max(float(initial()), 0.0))
+    if grid.dimension == 1:
+        return np.clip(grid.cell_averages(density), 0, None)
+    edges, columns = grid.x.edges, grid.x.cells
+    strips = [PlaneGrid(Grid(edges[s], edges[min(s + SAMPLING_STRIP, columns)], min(SAMPLING_STRIP, columns - s)),
+                        grid.y) for s in range(0, columns, SAMPLING_STRIP)]
+    return np.clip(np.concatenate([strip.cell_averages(density) for strip in strips]), 0, None)
+
+
+def _advance(state: np.ndarray, coordinates: list[np.ndarray], alive: np.ndarray, rates: np.ndarray,
+             motion: _Motion, problem: Problem, rng: np.random.Generator) -> None:
+    """Move every living robot through one control interval with constant jump rates (in place)."""
     n_states = rates.shape[0]
     exit_rate = np.abs(np.diag(rates))  # λ_q (the diagonal is ≤ 0; abs also turns −0.0 into 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -238,11 +403,10 @@ def _advance(state, x, alive, rates, velocities, problem, rng, exact, dt) -> Non
             waiting = rng.exponential(size=active.size) / exit_rate[q]
         jumps = waiting < remaining
         sojourn = np.where(jumps, waiting, remaining)
-        if exact:
-            x[active] += np.asarray(velocities)[q] * sojourn
-        else:
-            x[active] = _move(x[active], q, sojourn, velocities, dt)
-        inside = (x[active] >= problem.lower) & (x[active] <= problem.upper)
+        moved = motion.move([c[active] for c in coordinates], q, sojourn, problem.domain)
+        for c, values in zip(coordinates, moved):
+            c[active] = values
+        inside = _inside(moved, problem.domain)
         alive[active[~inside]] = False
         jumps &= inside
         movers = active[jumps]
@@ -254,36 +418,80 @@ def _advance(state, x, alive, rates, velocities, problem, rng, exact, dt) -> Non
         active = movers
 
 
-def _move(x: np.ndarray, q: np.ndarray, duration: np.ndarray, velocities, dt: float) -> np.ndarray:
-    """RK4 with step ``dt`` (last step shortened) of dx/dt = v_q(x) for every robot over its own duration."""
-    x = x.copy()
-    left = duration.copy()
-    while np.any(left > 0):
-        h = np.minimum(left, dt)
-        for i, v in enumerate(velocities):
-            mine = (q == i) & (h > 0)
-            if not np.any(mine):
-                continue
-            speed = (lambda y, v=v: np.full_like(y, v)) if isinstance(v, float) else (lambda y, v=v: v(x=y))
-            y, hh = x[mine], h[mine]
-            k1 = speed(y)
-            k2 = speed(y + 0.5 * hh * k1)
-            k3 = speed(y + 0.5 * hh * k2)
-            k4 = speed(y + hh * k3)
-            x[mine] = y + hh / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        left -= h
-    return x
+def _inside(coordinates: Sequence[np.ndarray], domain: tuple[tuple[float, float], ...]) -> np.ndarray:
+    """Whether each point (one array per axis) lies in the closed domain."""
+    return functools.reduce(np.logical_and, [(c >= low) & (c <= high) for c, (low, high) in zip(coordinates, domain)])
 
 
-def _snapshot(t, state, x, alive, edges, fine, fine_state, robots) -> Snapshot:
+def _rk4(points: np.ndarray, q: np.ndarray, duration: np.ndarray, fields: tuple[_Field, ...], dt: float,
+         domain: tuple[tuple[float, float], ...]) -> np.ndarray:
+    """RK4 with step ``dt`` (last step shortened) of dp/dt = v_q(p) for every robot over its own duration.
+
+    ``points`` is ``(m, D)``. The robots of each state are integrated together,
+    longest duration first, so that the ones still moving are a leading slice.
+    """
+    points = points.copy()
+    for i, velocity in enumerate(fields):
+        mine = np.flatnonzero(q == i)
+        order = mine[np.argsort(-duration[mine], kind="stable")]
+        points[order] = _rk4_sorted(points[order], duration[order], velocity, dt, domain)
+    return points
+
+
+def _rk4_sorted(y: np.ndarray, left: np.ndarray, velocity: _Field, dt: float,
+                domain: tuple[tuple[float, float], ...]) -> np.ndarray:
+    """RK4 of robots sorted by decreasing duration ``left``; a robot found outside the domain after a step stops."""
+    left = left.copy()
+    outside = np.zeros(left.size, dtype=bool)
+    moving = np.count_nonzero(left > 0)
+    while moving:
+        p, h = y[:moving], np.minimum(left[:moving], dt)
+        hh = h[:, None]
+        k1 = velocity(p)
+        k2 = velocity(p + 0.5 * hh * k1)
+        k3 = velocity(p + 0.5 * hh * k2)
+        k4 = velocity(p + hh * k3)
+        y[:moving] = np.where(outside[:moving, None], p, p + hh / 6 * (k1 + 2 * k2 + 2 * k3 + k4))
+        left[:moving] -= h
+        outside[:moving] |= ~_inside(y[:moving].T, domain)
+        moving = np.count_nonzero(left[:moving] > 0)
+    return y
+
+
+def _terminal_values(problem: Problem, state: np.ndarray, coordinates: list[np.ndarray],
+                     alive: np.ndarray) -> np.ndarray:
+    """``w_q(p)`` of every robot at its final state and position (0 for lost robots)."""
+    values = np.zeros(state.size)
+    for i, weight in enumerate(problem.model.weights):
+        mine = alive & (state == i)
+        values[mine] = weight(*(c[mine] for c in coordinates))
+    return values
+
+
+def _bin_index(coordinates: Sequence[np.ndarray], edges: tuple[np.ndarray, ...]) -> np.ndarray:
+    """Flat (C-order) bin of every point; a point on the last edge of an axis is in the last bin."""
+    index = np.zeros(np.shape(coordinates[0]), dtype=np.int64)
+    for c, e in zip(coordinates, edges):
+        index = index * (e.size - 1) + np.clip(np.searchsorted(e, c, side="right") - 1, 0, e.size - 2)
+    return index
+
+
+def _snapshot(t: float, state: np.ndarray, coordinates: list[np.ndarray], alive: np.ndarray,
+              edges: tuple[np.ndarray, ...], fine: ReducedProblem, fine_state: np.ndarray, robots: int) -> Snapshot:
+    """Histograms of the living robots of every state against the fine PDE density averaged over the bins."""
     grid = fine.discretization.grid
     n_states = fine.discretization.model.n_states
-    width = np.diff(edges)
-    histogram = np.array([np.histogram(x[alive & (state == i)], bins=edges)[0] / (robots * width)
-                          for i in range(n_states)])
-    # PDE density averaged over each bin: cell masses of the fine grid summed into the bins
-    masses = fine_state.reshape(n_states, -1) * grid.dx
-    which = np.clip(np.searchsorted(edges, grid.centers, side="right") - 1, 0, edges.size - 2)
-    density = np.array([np.bincount(which, weights=m, minlength=edges.size - 1) for m in masses]) / width
-    l1 = np.sum(np.abs(histogram - density) * width, axis=1)
+    shape = tuple(e.size - 1 for e in edges)
+    bins = math.prod(shape)
+    volume = functools.reduce(np.multiply.outer, [np.diff(e) for e in edges])  # bin lengths or areas, `shape`
+    labels = state[alive] * bins + _bin_index([c[alive] for c in coordinates], edges)
+    counts = np.bincount(labels, minlength=n_states * bins).reshape(n_states, *shape)
+    histogram = counts / (robots * volume)
+    # PDE density averaged over each bin: the masses of the fine cells summed into the bins of their centres
+    masses = fine_state.reshape(n_states, -1) * grid.cell_volume
+    centres = [c.ravel() for c in np.meshgrid(*(axis.centers for axis in grid.axes), indexing="ij")]
+    which = _bin_index(centres, edges)
+    density = np.array([np.bincount(which, weights=m, minlength=bins) for m in masses]).reshape(n_states, *shape)
+    density = density / volume
+    l1 = np.sum((np.abs(histogram - density) * volume).reshape(n_states, -1), axis=1)
     return Snapshot(t, histogram, density, l1)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import math
 import os
 import sys
 import warnings
@@ -57,7 +58,7 @@ def _parser() -> argparse.ArgumentParser:
     controlled(sim)
     sim.add_argument("--robots", type=int, default=100_000, help="number of robots (default 100000)")
     sim.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    sim.add_argument("--dt", type=float, help="RK4 step for positions (only for velocities that depend on x)")
+    sim.add_argument("--dt", type=float, help="RK4 step for positions (only for velocities that depend on the position)")
 
     conv = commands.add_parser("convergence", help="J and switching times against cells for each scheme")
     common(conv)
@@ -197,8 +198,8 @@ def _simulate(args) -> int:
 
     if args.robots < 2:
         raise SpecError(f"--robots must be at least 2 (got {args.robots})", source="command line")
-    if args.dt is not None and args.dt <= 0:
-        raise SpecError(f"--dt must be positive (got {args.dt})", source="command line")
+    if args.dt is not None and not (math.isfinite(args.dt) and args.dt > 0):
+        raise SpecError(f"--dt must be a positive number (got {args.dt})", source="command line")
     problem, controls, _, _, directory = _controlled_source(args, "simulate")
     try:
         run = simulate(problem, controls, robots=args.robots, seed=args.seed, dt=args.dt)
