@@ -67,6 +67,13 @@ def starting_guesses(problem: Problem) -> list[tuple[str, np.ndarray]]:
     return guesses
 
 
+#: Ipopt options for ``transcription.presolve: ncg-warm``: start the barrier parameter small and keep the
+#: NCG point (bang-bang controls sit on their bounds) instead of pushing it into the interior, so that Ipopt
+#: polishes the NCG optimum to its KKT tolerance in a few iterations. With ``ncg`` Ipopt starts its barrier
+#: path afresh from the NCG point, which costs more iterations (each with an exact Hessian) but can move to a
+#: better local optimum (it does on the paper's problem).
+WARM_START_IPOPT = {"mu_init": 1e-9, "mu_strategy": "monotone", "bound_push": 1e-10, "bound_frac": 1e-10}
+
 #: Shifted starts are pulled this fraction of the way to the middle of the box.
 SHIFT_BLEND = 0.1
 
@@ -187,13 +194,16 @@ def _solver(problem: Problem, method: str, verbose: bool) -> tuple[Callable[[Red
         return (lambda reduced, start: transcription.solve(reduced, start, problem.ipopt_options, verbose),
                 transcription.name)
 
+    warm = problem.presolve == "ncg-warm"
+    ipopt = {**WARM_START_IPOPT, **problem.ipopt_options} if warm else problem.ipopt_options
+
     def presolved(reduced: ReducedProblem, start: np.ndarray) -> Solution:
         guess = projected_ncg(reduced, start, options, progress)
-        solution = transcription.solve(reduced, guess.controls, problem.ipopt_options, verbose)
+        solution = transcription.solve(reduced, guess.controls, ipopt, verbose)
         return dataclasses.replace(solution, stats={**solution.stats, "presolve_iterations": guess.iterations,
                                                     "presolve_J_eps": float(guess.cost_history[-1, 1])})
 
-    return presolved, f"{transcription.name} (NCG presolve)"
+    return presolved, f"{transcription.name} ({'warm-started from the NCG presolve' if warm else 'NCG presolve'})"
 
 
 def _print_ncg_iteration(iteration: int, J: float, J_eps: float, projected_gradient: float) -> None:

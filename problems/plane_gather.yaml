@@ -2,9 +2,13 @@
 # Robots move north, south, east or west at speed v, or stop; the controls are the
 # rates of switching *into* each behaviour, as in Milutinović & Lima's eq. (2). All
 # robots start stopped in a blob west of a wall and should end stopped in a target
-# region east of it. The wall, 4.5 < x < 5.5 from y = 3.5 up to the north edge, is an
+# region east of it. The wall, 3.75 < x < 6.25 from y = 3.75 up to the north edge, is an
 # obstacle: inside it every velocity is zero, so a robot that runs into it is stuck
 # there. The population must go around the wall through the gap in the south.
+# The wall's edges lie on cell faces of every grid with a multiple of 8 cells per axis:
+# then the robots that pile up against it sit in wall cells, where they cannot move, as
+# in the Monte Carlo simulation. (On a grid that cuts the wall, the pile sits in a cell
+# whose centre is outside the wall and slides along it.)
 name: plane_gather
 description: Five behaviours in the plane; gather a blob in a target region behind a wall.
 parameters:
@@ -17,13 +21,13 @@ intervals: 100
 epsilon: 1.0e-6
 states:
   - name: north
-    velocity: [0, "0 if (4.5 < x < 5.5 and 3.5 < y) else v"]
+    velocity: [0, "0 if (3.75 < x < 6.25 and 3.75 < y) else v"]
   - name: south
-    velocity: [0, "0 if (4.5 < x < 5.5 and 3.5 < y) else -v"]
+    velocity: [0, "0 if (3.75 < x < 6.25 and 3.75 < y) else -v"]
   - name: east
-    velocity: ["0 if (4.5 < x < 5.5 and 3.5 < y) else v", 0]
+    velocity: ["0 if (3.75 < x < 6.25 and 3.75 < y) else v", 0]
   - name: west
-    velocity: ["0 if (4.5 < x < 5.5 and 3.5 < y) else -v", 0]
+    velocity: ["0 if (3.75 < x < 6.25 and 3.75 < y) else -v", 0]
   - name: stop
     velocity: [0, 0]
     initial: exp(-((x - 2)**2 + (y - 6)**2) / 0.5) / (0.5 * pi)     # blob at (2, 6), σ = 0.5
@@ -61,6 +65,7 @@ discretization:
   fine_factor: 2  # J_fine on 128 × 128
 transcription:
   method: reduced
+  presolve: ncg-warm  # Ipopt polishes the NCG optimum (9 iterations on 16 × 16) instead of restarting (139)
 solver:
   ncg:
     ftol: 1.0e-9  # J^ε to about 8 digits; the default 1e-12 adds ~30 iterations that change J by < 1e-7

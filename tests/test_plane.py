@@ -141,3 +141,27 @@ def test_cell_list_on_an_interval_is_rejected():
         two_state_problem(cells=[10, 10])
     assert info.value.path == "discretization.cells"
     assert "one cell count per axis (1)" in info.value.reason
+
+
+def test_nothing_leaves_an_obstacle_whose_edges_are_cell_faces():
+    """Inside the wall every velocity is zero: robots that ran into it stay, whatever their state.
+
+    The wall's edges are cell faces, where the field jumps; the flux there is taken from the side the
+    robots come from, so no column of an obstacle cell moves mass to a cell outside the wall.
+    """
+    wall = "(1.5 < x < 2.5 and y > 1.0)"
+    problem = plane_problem(
+        velocity=[f"0 if {wall} else 0.8", f"0 if {wall} else -0.4"], cells=[16, 12], scheme="upwind5",
+        states=[{"name": "a", "velocity": [f"0 if {wall} else 0.8", f"0 if {wall} else -0.4"], "initial": BLOB},
+                {"name": "b", "velocity": [f"0 if {wall} else -0.8", f"0 if {wall} else 0.4"]}],
+        transitions=[{"from": "a", "to": "b", "rate": "u"}, {"from": "b", "to": "a", "rate": "v"}])
+    disc = problem.discretize()
+    X, Y = disc.grid.centers
+    inside = np.tile(((1.5 < X) & (X < 2.5) & (Y > 1.0)).ravel(), 2)
+    transport = disc.transport.toarray()
+    assert np.abs(transport[np.ix_(~inside, inside)]).max() == 0  # no flux out of the wall
+    assert np.abs(transport[np.ix_(inside, ~inside)]).max() > 0  # but robots do run into it
+    reduced = reduced_problem(problem)
+    states = reduced.forward(np.full((problem.intervals, 2), 0.7))
+    stuck = states[:, inside].sum(axis=1)
+    assert np.all(np.diff(stuck) > 0)

@@ -12,8 +12,10 @@ In the plane the transport is assembled dimension by dimension: every row
 of cells along x is a one-dimensional transport with the x-velocity at its
 faces, every column along y one with the y-velocity, and ``∇·(vρ)`` is their
 sum. The flux through a face is its one-dimensional reconstruction times the
-velocity at the face centre, so the scheme is conservative and, for fields
-that vary in the transverse direction, second-order accurate.
+velocity at the face centre (seen from either side where the field jumps,
+:func:`popocp.discretize.schemes.transport_matrix`), so the scheme is
+conservative and, for fields that vary in the transverse direction,
+second-order accurate.
 """
 
 from __future__ import annotations
@@ -32,6 +34,9 @@ from popocp.model import PopulationModel
 
 #: RK4 steps are chosen so that (max|v|/dx + max exit rate) * dt stays below this.
 DEFAULT_COURANT = 0.8
+
+#: Where the two sides of a face are sampled, in cell widths from the face.
+FACE_OFFSET = 1e-9
 
 
 @dataclass(frozen=True)
@@ -59,35 +64,46 @@ class Discretization:
     def _transport(self, velocity: tuple) -> sp.csr_matrix:
         """Transport matrix of one state: the sum of the line transports along every axis."""
         scheme = SCHEMES[self.scheme_name]
+        sides = self.face_velocities(velocity)  # per axis: (just left of / below every face, just right / above)
         if self.grid.dimension == 1:
-            return transport_matrix(self.face_velocities(velocity)[0], self.grid.dx, scheme)
+            left, right = sides[0]
+            return transport_matrix(left, self.grid.dx, scheme, right)
         nx, ny = self.grid.shape
-        along_x, along_y = self.face_velocities(velocity)  # (nx + 1, ny), (nx, ny + 1)
+        (x_left, x_right), (y_left, y_right) = sides  # (nx + 1, ny) and (nx, ny + 1)
         rows, cols, values = [], [], []
         for j in range(ny):  # the row of cells i * ny + j, i = 0 … nx − 1
-            line = transport_matrix(along_x[:, j], self.grid.x.dx, scheme).tocoo()
+            line = transport_matrix(x_left[:, j], self.grid.x.dx, scheme, x_right[:, j]).tocoo()
             rows.append(line.row * ny + j)
             cols.append(line.col * ny + j)
             values.append(line.data)
         for i in range(nx):  # the column of cells i * ny + j, j = 0 … ny − 1
-            line = transport_matrix(along_y[i, :], self.grid.y.dx, scheme).tocoo()
+            line = transport_matrix(y_left[i, :], self.grid.y.dx, scheme, y_right[i, :]).tocoo()
             rows.append(i * ny + line.row)
             cols.append(i * ny + line.col)
             values.append(line.data)
         size = self.grid.size
         return sp.csr_matrix((np.concatenate(values), (np.concatenate(rows), np.concatenate(cols))), shape=(size, size))
 
-    def face_velocities(self, velocity: tuple) -> tuple[np.ndarray, ...]:
-        """The velocity component normal to every face: ``(M + 1,)`` on an interval; in the plane
-        ``(nx + 1, ny)`` on the x-faces and ``(nx, ny + 1)`` on the y-faces."""
-        if self.grid.dimension == 1:
-            edges = self.grid.edges
-            return (np.broadcast_to(np.asarray(velocity[0](edges), dtype=float), edges.shape),)
-        x, y = self.grid.x, self.grid.y
-        faces_x = np.meshgrid(x.edges, y.centers, indexing="ij")
-        faces_y = np.meshgrid(x.centers, y.edges, indexing="ij")
-        return tuple(np.broadcast_to(np.asarray(component(*faces), dtype=float), faces[0].shape)
-                     for component, faces in zip(velocity, (faces_x, faces_y)))
+    def face_velocities(self, velocity: tuple) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+        """The velocity component normal to every face, just before and just after it along the axis.
+
+        Per axis a pair ``(v_L, v_R)``: evaluated at ``FACE_OFFSET`` cell widths on either side of the
+        face centre (on the boundary faces: at the face), so that a field that jumps at a face (the edge
+        of an obstacle) is seen from both sides, and a continuous field is its face value. Shapes ``(M + 1,)`` on an
+        interval; in the plane ``(nx + 1, ny)`` on the x-faces and ``(nx, ny + 1)`` on the y-faces.
+        """
+        axes = self.grid.axes
+        out = []
+        for a, component in enumerate(velocity):
+            sides = []
+            for sign in (-1.0, 1.0):
+                points = [axis.edges if b == a else axis.centers for b, axis in enumerate(axes)]
+                points[a] = points[a] + sign * FACE_OFFSET * axes[a].dx
+                points[a][[0, -1]] = axes[a].lower, axes[a].upper  # a boundary face: the normal velocity on it
+                grid = np.meshgrid(*points, indexing="ij")
+                sides.append(np.broadcast_to(np.asarray(component(*grid), dtype=float), grid[0].shape))
+            out.append(tuple(sides))
+        return tuple(out)
 
     @property
     def size(self) -> int:
@@ -107,7 +123,8 @@ class Discretization:
     @cached_property
     def max_speeds(self) -> np.ndarray:
         """``(N, D)``: the largest |velocity component| of each state on the faces normal to each axis."""
-        return np.array([[float(np.max(np.abs(f))) for f in self.face_velocities(v)] for v in self.model.velocities])
+        return np.array([[float(max(np.max(np.abs(left)), np.max(np.abs(right)))) for left, right in
+                          self.face_velocities(v)] for v in self.model.velocities])
 
     @property
     def max_speed(self) -> float:

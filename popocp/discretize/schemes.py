@@ -72,17 +72,29 @@ SCHEMES: dict[str, Scheme] = {
 }
 
 
-def transport_matrix(face_velocity: np.ndarray, dx: float, scheme: Scheme) -> sp.csr_matrix:
+def transport_matrix(face_velocity: np.ndarray, dx: float, scheme: Scheme,
+                     velocity_right: np.ndarray | None = None) -> sp.csr_matrix:
     """Matrix ``T`` of the semi-discrete transport ``dρ/dt = T ρ`` for one state.
+
+    The flux through a face is ``v_L⁺ ρ_L + v_R⁻ ρ_R``: the velocity just left
+    of the face times the reconstruction from the left when it points right,
+    plus the velocity just right of the face times the reconstruction from
+    the right when it points left. For a continuous field ``v_L = v_R`` and
+    this is plain upwinding; where the field jumps at a face (the edge of an
+    obstacle), robots inside the obstacle (``v = 0`` on their side) never
+    cross the face, while robots running into it do.
 
     Parameters
     ----------
     face_velocity
-        ``(cells + 1,)`` velocity at every face, boundaries included.
+        ``(cells + 1,)`` velocity at every face, boundaries included (``v_L``,
+        taken just left of the face where the field jumps).
     dx
         Cell width.
     scheme
         Face reconstruction.
+    velocity_right
+        ``v_R``, the velocity just right of every face; default ``face_velocity``.
 
     Returns
     -------
@@ -90,30 +102,36 @@ def transport_matrix(face_velocity: np.ndarray, dx: float, scheme: Scheme) -> sp
         ``(cells, cells)`` matrix; its columns sum to zero except for the
         cells next to an outflow boundary face, whose sums are negative.
     """
-    cells = face_velocity.size - 1
+    left = np.asarray(face_velocity, dtype=float)
+    right = left if velocity_right is None else np.asarray(velocity_right, dtype=float)
+    cells = left.size - 1
     low, high = min(scheme.stencil), max(scheme.stencil)
-    direction = np.sign(face_velocity)
+    rightward = (left > 0) & (right > 0)  # faces where the flow is uniformly to the right on both sides
+    leftward = (left < 0) & (right < 0)
     # flux[f] = sum over (cell, coefficient) of face f; faces 0..cells
     rows, cols, vals = [], [], []
-    for face, velocity in enumerate(face_velocity):
-        if velocity == 0.0 or (face == 0 and velocity > 0) or (face == cells and velocity < 0):
-            continue  # no flow, or an inflow boundary face: zero inflow (eq. (13)) means zero flux
-        # The faces around the stencil's cells: cells face-1+low … face-1+high (v > 0) or face-high … face-low.
-        first, last = (face - 1 + low, face + high) if velocity > 0 else (face - high, face - low + 1)
-        uniform = np.all(direction[max(first, 0):min(last, cells) + 1] == np.sign(velocity))
-        # An outflow boundary face has no downwind data: first-order upwind there keeps the outflux v ρ ≥ 0.
-        first_order = face in (0, cells) or not uniform
-        for offset, coefficient in ({0: 1.0} if first_order else scheme.stencil).items():
-            cell = face - 1 + offset if velocity > 0 else face - offset
-            if not 0 <= cell < cells:
-                continue  # zero density outside the domain
-            flux = velocity * coefficient / dx
-            if face - 1 >= 0:  # flux leaves the cell on the left of the face
-                rows.append(face - 1)
-                cols.append(cell)
-                vals.append(-flux)
-            if face < cells:  # and enters the cell on its right
-                rows.append(face)
-                cols.append(cell)
-                vals.append(flux)
+    for face in range(cells + 1):
+        for velocity, to_right in ((left[face], True), (right[face], False)):
+            if not (velocity > 0 if to_right else velocity < 0):
+                continue  # only v_L⁺ and v_R⁻ carry flux
+            if (face == 0 and to_right) or (face == cells and not to_right):
+                continue  # an inflow boundary face: zero inflow (eq. (13)) means zero flux
+            # The faces around the stencil's cells: cells face-1+low … face-1+high (v > 0) or face-high … face-low.
+            first, last = (face - 1 + low, face + high) if to_right else (face - high, face - low + 1)
+            uniform = np.all((rightward if to_right else leftward)[max(first, 0):min(last, cells) + 1])
+            # An outflow boundary face has no downwind data: first-order upwind there keeps the outflux v ρ ≥ 0.
+            first_order = face in (0, cells) or not uniform
+            for offset, coefficient in ({0: 1.0} if first_order else scheme.stencil).items():
+                cell = face - 1 + offset if to_right else face - offset
+                if not 0 <= cell < cells:
+                    continue  # zero density outside the domain
+                flux = velocity * coefficient / dx
+                if face - 1 >= 0:  # flux leaves the cell on the left of the face
+                    rows.append(face - 1)
+                    cols.append(cell)
+                    vals.append(-flux)
+                if face < cells:  # and enters the cell on its right
+                    rows.append(face)
+                    cols.append(cell)
+                    vals.append(flux)
     return sp.csr_matrix((vals, (rows, cols)), shape=(cells, cells))
