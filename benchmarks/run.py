@@ -370,15 +370,15 @@ def main() -> None:
     previous = HERE / "results.json"
     if previous.exists():  # keep the rows of the case groups not rerun now
         rows = [r for r in json.loads(previous.read_text())["rows"] if r["case"].split(",")[0] not in cases]
-    for name, make in (("profile", lambda: profile_cases([100, 128, 200, 400])),
+    for name, make in (("profile", lambda: profile_cases([100, 128, 200, 400])),  # grids of the 1D paper problem
                        ("Monte Carlo", lambda: montecarlo_cases(10**4 if args.quick else 10**6, repeats)),
                        ("paper", lambda: paper_cases(repeats)),
                        ("scaling", lambda: scaling_cases([50, 100] if args.quick else [100, 128, 200, 400, 800, 1600],
                                                          repeats)),
                        ("options", lambda: option_cases(50 if args.quick else 100, 20 if args.quick else 30)),
                        ("peer", lambda: peer_cases([20] if args.quick else [30, 50, 100], 20 if args.quick else 50)),
-                       ("plane", lambda: plane_cases([12, 16] if args.quick else [16, 24, 32, 48, 64],
-                                                     [8] if args.quick else [8, 12, 16, 24, 32, 48, 64]))):
+                       ("plane", lambda: plane_cases([8, 16] if args.quick else [16, 24, 32, 48, 64],
+                                                     [8] if args.quick else [8, 16, 24, 32, 48, 64]))):
         if name in cases:
             print(f"benchmarks: {name} …", flush=True)
             rows += make()
