@@ -24,6 +24,7 @@ EXPECTED = [
     "04_monte_carlo.ipynb",
     "05_grid_convergence.ipynb",
     "06_write_your_own_problem.ipynb",
+    "07_a_population_in_the_plane.ipynb",
 ]
 
 #: Private names of popocp: ``from popocp.x import _y`` (also inside a parenthesised or comma list),
