@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from popocp.direct import TRANSCRIPTIONS
+from popocp.errors import SpecError
 from popocp.indirect import NCGOptions, projected_ncg
 from popocp.reduced import ReducedProblem
 from popocp.result import Result, Start
@@ -144,12 +145,18 @@ def solve(
         if best is None or evaluation.J_eps > best[2].J_eps + 1e-9 * abs(best[2].J_eps):  # ties keep the first
             best = (label, solution, evaluation)
 
-    for label, start in guesses:
-        run(label, start)
-    first_best = best[1].controls
-    model = problem.model
-    for shift in problem.multistart_shifts if multistart else ():
-        run(f"best shifted by {shift:+d} intervals", shifted(first_best, shift, model.control_lower, model.control_upper))
+    try:
+        for label, start in guesses:
+            run(label, start)
+        first_best = best[1].controls
+        model = problem.model
+        for shift in problem.multistart_shifts if multistart else ():
+            run(f"best shifted by {shift:+d} intervals",
+                shifted(first_best, shift, model.control_lower, model.control_upper))
+    except SpecError as error:  # e.g. Ipopt rejected an option: name the spec it came from
+        if error.source != "<spec>":
+            raise
+        raise SpecError(error.reason, source=problem.source, path=error.path) from None
     label, solution, evaluation = best
     J_fine, fine_cells = fine_value(problem, solution.controls)
     disc = reduced.discretization

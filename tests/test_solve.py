@@ -110,3 +110,12 @@ def test_paper_problem_default_settings_has_the_reported_structure():
     assert result.J_eps >= 1.3920 * 0.995 and result.J_fine >= 1.3920 * 0.995
     assert len(result.switching_times["u3"]) == 1 and 1.4 < result.switching_times["u3"][0] < 1.8
     assert result.switching_times["u3"][0] < result.switching_times["u1"][-1]  # u3 turns on while u1 is still 2
+
+
+def test_ipopt_options_read_numbers_written_without_a_dot():
+    from popocp.direct.base import ipopt_options
+
+    options = ipopt_options({"mu_init": "1e-9", "max_iter": "50", "mu_strategy": "adaptive"}, verbose=False)
+    assert options["ipopt.mu_init"] == 1e-9 and isinstance(options["ipopt.mu_init"], float)
+    assert options["ipopt.max_iter"] == 50 and isinstance(options["ipopt.max_iter"], int)
+    assert options["ipopt.mu_strategy"] == "adaptive"

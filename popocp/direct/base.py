@@ -29,9 +29,23 @@ class Transcription(Protocol):
 
 
 def ipopt_options(user: Mapping[str, Any], verbose: bool) -> dict[str, Any]:
-    """nlpsol options: defaults, then the user's Ipopt options (they win)."""
-    options = {**IPOPT_DEFAULTS, "print_level": 5 if verbose else 0, "sb": "yes", **user}
+    """nlpsol options: defaults, then the user's Ipopt options (they win).
+
+    A string that reads as a number becomes one: YAML reads ``1e-9`` (no dot) as a string.
+    """
+    options = {**IPOPT_DEFAULTS, "print_level": 5 if verbose else 0, "sb": "yes",
+               **{key: _as_number(value) for key, value in user.items()}}
     return {"print_time": False, **{f"ipopt.{k}": v for k, v in options.items()}}
+
+
+def _as_number(value: Any) -> Any:
+    if isinstance(value, str):
+        for kind in (int, float):
+            try:
+                return kind(value)
+            except ValueError:
+                pass
+    return value
 
 
 def make_solver(name: str, nlp: dict, options: dict) -> ca.Function:
