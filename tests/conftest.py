@@ -44,3 +44,18 @@ def two_state_problem(**changes) -> popocp.Problem:
     }
     data.update(changes)
     return popocp.build_problem(data, "two_state.yaml")
+
+
+def extruded_problem(line: popocp.Problem) -> popocp.Problem:
+    """A 1D problem of :func:`two_state_problem` extruded into the plane: y ∈ [0, 2], no y-motion, 7 rows.
+
+    The initial density is halved, so that the mass stays 1; the weight does not depend on y.
+    """
+    first, second = line.data["states"]
+    return popocp.build_problem({
+        **line.data,
+        "domain": {"x": line.data["domain"]["x"], "y": [0.0, 2.0]},
+        "states": [{**first, "velocity": [first["velocity"], 0], "initial": f"({first['initial']}) / 2"},
+                   {**second, "velocity": [second["velocity"], 0]}],
+        "discretization": {**line.data["discretization"], "cells": [line.data["discretization"]["cells"], 7]},
+    }, "plane.yaml")

@@ -14,7 +14,7 @@ from popocp.cli import main
 from popocp.io import write_controls_csv
 from popocp.solve import reduced_problem
 
-from .conftest import ROOT, two_state_problem
+from .conftest import ROOT, extruded_problem, two_state_problem
 from .test_plane import plane_problem
 
 PLANE_GATHER = ROOT / "problems" / "plane_gather.yaml"
@@ -52,14 +52,7 @@ def test_with_all_rates_zero_positions_are_exact_shifts():
 
 def test_without_y_motion_the_statistics_are_those_of_the_one_dimensional_problem():
     line = two_state_problem(cells=40, intervals=8).with_settings({"discretization.fine_factor": 4})  # 160 cells
-    plane = popocp.build_problem({
-        **line.data,
-        "domain": {"x": [0.0, 4.0], "y": [0.0, 2.0]},
-        "states": [{**line.data["states"][0], "velocity": [0.5, 0],
-                    "initial": f"({line.data['states'][0]['initial']}) / 2"},
-                   {**line.data["states"][1], "velocity": [0, 0]}],
-        "discretization": {"cells": [40, 7], "scheme": "upwind3"},
-    }, "plane.yaml")
+    plane = extruded_problem(line)
     controls = random_controls(line, 1)
     robots = 200_000
     one = simulate(line, controls, robots=robots, seed=1)

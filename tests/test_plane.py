@@ -11,7 +11,7 @@ import popocp
 from popocp.errors import SpecError
 from popocp.solve import reduced_problem
 
-from .conftest import two_state_problem
+from .conftest import extruded_problem, two_state_problem
 
 BLOB = "exp(-((x - 1.5)**2 + (y - 1.2)**2) / (2 * 0.09)) / (2 * pi * 0.09)"
 
@@ -55,14 +55,7 @@ def test_pure_transport_is_the_exact_shift_to_the_order_of_the_scheme():
 
 def test_a_problem_without_y_motion_gives_the_one_dimensional_answer():
     line = two_state_problem(cells=40, intervals=8)
-    plane = popocp.build_problem({
-        **{k: v for k, v in line.data.items()},
-        "domain": {"x": [0.0, 4.0], "y": [0.0, 2.0]},
-        "states": [{**line.data["states"][0], "velocity": [0.5, 0],
-                    "initial": f"({line.data['states'][0]['initial']}) / 2"},
-                   {**line.data["states"][1], "velocity": [0, 0]}],
-        "discretization": {"cells": [40, 7], "scheme": "upwind3"},
-    }, "plane.yaml")
+    plane = extruded_problem(line)
     one, two = reduced_problem(line), reduced_problem(plane)
     assert one.steps == two.steps
     controls = np.random.default_rng(1).uniform(0, 1, size=(line.intervals, 2))
