@@ -1,0 +1,1 @@
+"""Kinematic control of vehicle platoons by task-priority inverse kinematics (Antonelli & Chiaverini, 2006)."""

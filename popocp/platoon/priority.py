@@ -1,0 +1,287 @@
+"""Combination of prioritised tasks into one commanded platoon velocity.
+
+Each level ``i`` (highest priority first) is given its Jacobian ``J_i`` and its closed-loop reference
+``v_i = σ̇_d + Λ_i(σ_d − σ)``.  Three standard forms are available (``#`` is the generalised inverse
+of :func:`popocp.platoon.pinv.invert`, the same method for every inverted matrix):
+
+``'nakamura'``
+    Classic task priority (Nakamura, Hanafusa & Yoshikawa 1987), extended recursively to ``k``
+    levels with augmented projectors (Siciliano & Slotine 1991):
+    ``v ← v + (J_i N_{A,i−1})^# (v_i − J_i v)``.
+``'singularity_robust'``
+    Chiaverini (1997): ``v = J_1^# v_1 + N_1 J_2^# v_2``; for ``k`` levels
+    ``v = Σ_i N_{A,i−1} J_i^# v_i`` with ``N_{A,i} = I − J_{A,i}^# J_{A,i}``,
+    ``J_{A,i} = [J_1; …; J_i]`` (``N_{A,0} = I``).  Lower levels never need the inverse of the
+    projected ``J_i N_{A,i−1}``, which is what makes the form robust to algorithmic singularities
+    (conflicting tasks); lower tasks are only approximately tracked.
+``'null_space'``
+    Nested null-space-based behavioural control, NSB (Antonelli & Chiaverini 2006; Antonelli,
+    Arrichiello & Chiaverini 2008): ``v = J_1^# v_1 + N_1(J_2^# v_2 + N_2(J_3^# v_3 + …))`` with the
+    level's own projector ``N_i = I − J_i^# J_i``.  It differs from the augmented form from the
+    third level on: ``N_1 N_2`` replaces ``N_{A,2}``; they coincide when the projectors commute (e.g.
+    mutually orthogonal task rows), otherwise level 3 can disturb level 2 (``J_2 N_1 N_2 ≠ 0``), but
+    never level 1.
+
+For two levels, ``'singularity_robust'`` and ``'null_space'`` are identical; all three coincide
+when the tasks are compatible (``J_2 J_1^# = 0``) and the inverses are exact.
+
+Activation (our choice, not from the papers)
+--------------------------------------------
+A level may carry per-row activations ``h ∈ [0, 1]`` (e.g. avoidance task weights).  Rows with
+``h = 0`` are dropped.  The other rows enter every formula through the scaled Jacobian
+``J̃ = H J`` and reference ``ṽ = H v`` (``H = diag(h)``), with the activation-weighted inverse
+``W = J̃^# H`` in place of ``J^#`` and ``I − W J̃`` in place of the projector.  With ``H = I`` every
+formula above is recovered exactly.  For ``'singularity_robust'`` and ``'null_space'`` with a
+full-row-rank level and exact inverse, ``W J̃ = H``, so each row achieves the blend
+``h v_i + (1 − h)·(its rate from the lower levels)`` (``'nakamura'`` has no such simple reading for
+fractional ``h``).  With ``'dls'`` or
+``'filtered'`` (``λ > 0``) the inverse is a continuous function of ``J̃``, hence the commanded
+velocity is continuous in the activations even when rows enter or leave; with ``'pinv'`` it may jump.
+
+References
+----------
+- Y. Nakamura, H. Hanafusa, T. Yoshikawa, "Task-priority based redundancy control of robot
+  manipulators", Int. J. Robotics Research 6 (1987).
+- B. Siciliano, J.-J. E. Slotine, "A general framework for managing multiple tasks in highly
+  redundant robotic systems", ICAR 1991.
+- S. Chiaverini, "Singularity-robust task-priority redundancy resolution for real-time kinematic
+  control of robot manipulators", IEEE Trans. Robotics and Automation 13 (1997).
+- G. Antonelli, S. Chiaverini, "Kinematic control of platoons of autonomous vehicles", IEEE Trans.
+  Robotics 22 (2006).
+- G. Antonelli, F. Arrichiello, S. Chiaverini, "The null-space-based behavioral control for
+  autonomous robotic systems", Intelligent Service Robotics 1 (2008).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from popocp.platoon.pinv import check_options, invert
+from popocp.platoon.tasks import TaskValue
+
+FORMS = ("nakamura", "singularity_robust", "null_space")
+
+
+@dataclass(frozen=True)
+class Level:
+    """One priority level.
+
+    Attributes
+    ----------
+    jacobian
+        ``J_i``, shape ``(m_i, 2n)``.
+    reference
+        ``v_i = σ̇_d + Λ_i(σ_d − σ)``, shape ``(m_i,)``, computed by the caller.
+    activation
+        A number in ``[0, 1]`` for the whole level, or an ``(m_i,)`` array of per-row activations
+        (pass :attr:`popocp.platoon.tasks.TaskValue.weights` for avoidance tasks).
+    """
+
+    jacobian: np.ndarray
+    reference: np.ndarray
+    activation: float | np.ndarray = 1.0
+
+
+@dataclass(frozen=True)
+class PriorityStep:
+    """The combined command and its log.
+
+    Attributes
+    ----------
+    velocity
+        Commanded stacked velocity ``ṗ``, shape ``(2n,)``.
+    sigma_min
+        Per level, ``σ_min`` of the matrix inverted for that level (``J̃_i`` for
+        ``'singularity_robust'`` and ``'null_space'``, ``J̃_i N_{A,i−1}`` for ``'nakamura'``);
+        ``nan`` for a level with no active row.  Rows are scaled by their activation, so a partly
+        active row lowers ``σ_min`` (which is what lets the damped inverses fade it in continuously).
+    damping
+        Per level, the damping ``λ`` used for that inversion (``0`` for an inactive level).
+    """
+
+    velocity: np.ndarray
+    sigma_min: tuple[float, ...]
+    damping: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class _Active:
+    """The active rows of a level: ``J̃ = H J``, ``ṽ = H v`` and ``h``."""
+
+    jacobian: np.ndarray
+    reference: np.ndarray
+    weights: np.ndarray
+
+
+def level_from_task(task_value: TaskValue, desired: np.ndarray | float, gain: float | np.ndarray,
+                    desired_rate: np.ndarray | float | None = None) -> Level:
+    """Build a :class:`Level` from a task value with the closed-loop reference ``σ̇_d + Λ(σ_d − σ)``.
+
+    Parameters
+    ----------
+    task_value
+        A :class:`popocp.platoon.tasks.TaskValue`; its per-row ``weights`` become the activation.
+    desired
+        ``σ_d``, shape ``(m,)`` (or broadcastable).
+    gain
+        ``Λ``: a number, an ``(m,)`` diagonal or an ``(m, m)`` matrix.
+    desired_rate
+        ``σ̇_d`` (default zero).
+
+    Returns
+    -------
+    Level
+    """
+    error = np.broadcast_to(np.asarray(desired, dtype=float), task_value.value.shape) - task_value.value
+    gain = np.asarray(gain, dtype=float)
+    feedback = gain @ error if gain.ndim == 2 else gain * error
+    rate = 0.0 if desired_rate is None else np.asarray(desired_rate, dtype=float)
+    return Level(task_value.jacobian, rate + feedback, task_value.weights)
+
+
+def projector(jacobian: np.ndarray, weights: np.ndarray | None = None, method: str = "pinv",
+              damping: float = 0.1, threshold: float = 0.1) -> np.ndarray:
+    """Null-space projector ``I − J̃^# H J̃`` of the (activation-weighted) rows ``J̃ = H J``.
+
+    With ``weights=None`` (``H = I``) and ``method='pinv'`` this is the orthogonal projector
+    ``N = I − J^# J`` onto the null space of ``J``.  Stacking the Jacobians of several levels gives
+    the augmented projector ``N_A``.
+
+    Parameters
+    ----------
+    jacobian
+        ``J``, shape ``(m, n)``.
+    weights
+        Row activations ``h`` (``(m,)``); default all ones.
+    method, damping, threshold
+        As in :func:`popocp.platoon.pinv.invert`.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(n, n)``.
+    """
+    matrix = np.asarray(jacobian, dtype=float)
+    h = np.ones(matrix.shape[0]) if weights is None else np.asarray(weights, dtype=float)
+    scaled = h[:, None] * matrix
+    inverse = invert(scaled, method, damping, threshold).matrix
+    return np.eye(matrix.shape[1]) - (inverse * h) @ scaled
+
+
+def combine(levels: Sequence[Level], form: str = "singularity_robust", method: str = "filtered",
+            damping: float = 0.1, threshold: float = 0.1) -> PriorityStep:
+    """Commanded platoon velocity from prioritised task levels.
+
+    Parameters
+    ----------
+    levels
+        Highest priority first; all with the same number of columns ``2n``.
+    form
+        ``'nakamura'``, ``'singularity_robust'`` or ``'null_space'`` (module docstring).
+    method, damping, threshold
+        Generalised inverse used for every inverted matrix, see :func:`popocp.platoon.pinv.invert`.
+
+    Returns
+    -------
+    PriorityStep
+        The velocity and, per level, ``σ_min`` and ``λ`` of its inversion.
+
+    Raises
+    ------
+    ValueError
+        For an unknown form or method, no levels, or inconsistent shapes/activations.
+    """
+    if form not in FORMS:
+        raise ValueError(f"unknown priority form {form!r}; allowed: {', '.join(FORMS)}")
+    check_options(method, damping, threshold)
+    active, columns = _active_levels(levels)
+    solver = {"nakamura": _nakamura, "singularity_robust": _singularity_robust, "null_space": _null_space}[form]
+    velocity, logs = solver(active, columns, (method, damping, threshold))
+    sigma, lam = zip(*logs)
+    return PriorityStep(velocity, tuple(sigma), tuple(lam))
+
+
+_INACTIVE = (math.nan, 0.0)
+
+
+def _singularity_robust(active: list[_Active], columns: int, options: tuple) -> tuple[np.ndarray, list]:
+    velocity = np.zeros(columns)
+    projection = np.eye(columns)
+    logs = []
+    for i, level in enumerate(active):
+        if level.weights.size == 0:
+            logs.append(_INACTIVE)
+            continue
+        inversion = invert(level.jacobian, *options)
+        velocity += projection @ ((inversion.matrix * level.weights) @ level.reference)
+        logs.append((inversion.sigma_min, inversion.damping))
+        projection = _augmented(active[: i + 1], columns, options)
+    return velocity, logs
+
+
+def _nakamura(active: list[_Active], columns: int, options: tuple) -> tuple[np.ndarray, list]:
+    velocity = np.zeros(columns)
+    projection = np.eye(columns)
+    logs = []
+    for i, level in enumerate(active):
+        if level.weights.size == 0:
+            logs.append(_INACTIVE)
+            continue
+        inversion = invert(level.jacobian @ projection, *options)
+        residual = level.reference - level.jacobian @ velocity
+        velocity = velocity + (inversion.matrix * level.weights) @ residual
+        logs.append((inversion.sigma_min, inversion.damping))
+        projection = _augmented(active[: i + 1], columns, options)
+    return velocity, logs
+
+
+def _null_space(active: list[_Active], columns: int, options: tuple) -> tuple[np.ndarray, list]:
+    velocity = np.zeros(columns)
+    logs = []
+    for level in reversed(active):
+        if level.weights.size == 0:
+            logs.append(_INACTIVE)
+            continue
+        inversion = invert(level.jacobian, *options)
+        velocity = velocity + (inversion.matrix * level.weights) @ (level.reference - level.jacobian @ velocity)
+        logs.append((inversion.sigma_min, inversion.damping))
+    return velocity, logs[::-1]
+
+
+def _augmented(active: Sequence[_Active], columns: int, options: tuple) -> np.ndarray:
+    """``N_A = I − J̃_A^# H_A J̃_A`` of the stacked active rows."""
+    scaled = np.vstack([level.jacobian for level in active])
+    weights = np.concatenate([level.weights for level in active])
+    if weights.size == 0:
+        return np.eye(columns)
+    inverse = invert(scaled, *options).matrix
+    return np.eye(columns) - (inverse * weights) @ scaled
+
+
+def _active_levels(levels: Sequence[Level]) -> tuple[list[_Active], int]:
+    if len(levels) == 0:
+        raise ValueError("combine needs at least one level")
+    columns = np.shape(levels[0].jacobian)[-1]
+    return [_active_rows(level, index, columns) for index, level in enumerate(levels)], columns
+
+
+def _active_rows(level: Level, index: int, columns: int) -> _Active:
+    jacobian = np.asarray(level.jacobian, dtype=float)
+    reference = np.asarray(level.reference, dtype=float)
+    if jacobian.ndim != 2 or jacobian.shape[1] != columns:
+        raise ValueError(f"level {index}: jacobian must have shape (m, {columns}), got {jacobian.shape}")
+    if reference.shape != (jacobian.shape[0],):
+        raise ValueError(f"level {index}: reference must have shape ({jacobian.shape[0]},), got {reference.shape}")
+    try:
+        weights = np.broadcast_to(np.asarray(level.activation, dtype=float), reference.shape)
+    except ValueError:
+        raise ValueError(f"level {index}: activation must be a number or have shape {reference.shape}") from None
+    if np.any(~np.isfinite(weights)) or np.any(weights < 0) or np.any(weights > 1):
+        raise ValueError(f"level {index}: activation must lie in [0, 1]")
+    keep = weights > 0
+    h = weights[keep]
+    return _Active(h[:, None] * jacobian[keep], h * reference[keep], h)
