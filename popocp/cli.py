@@ -1,4 +1,4 @@
-"""Command line: ``popocp solve | compare | check | simulate | convergence``.
+"""Command line: ``popocp solve | compare | check | simulate | convergence | platoon``.
 
 Exit codes: 0 solved, 1 the solver did not converge (files are still
 written and ``status`` says why), 2 bad input (one line on stderr).
@@ -65,6 +65,10 @@ def _parser() -> argparse.ArgumentParser:
     conv.add_argument("--cells", type=int, nargs="+", help="cell counts (default: 50 100 200 400)")
     conv.add_argument("--schemes", nargs="+", help="schemes (default: upwind1 upwind3 upwind5)")
     conv.add_argument("-o", "--output", type=Path, help="output directory (default: runs/<problem name>-convergence)")
+
+    from popocp.platoon.cli import add_parser as add_platoon_parser
+
+    add_platoon_parser(commands)
     return parser
 
 
@@ -75,13 +79,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         return {"solve": _solve, "compare": _compare, "check": _check, "simulate": _simulate,
-                "convergence": _convergence}[args.command](args)
+                "convergence": _convergence, "platoon": _platoon}[args.command](args)
     except SpecError as error:
         print(f"popocp: error: {error}", file=sys.stderr)
         return 2
     except OSError as error:  # e.g. -o names an existing file or an unwritable place
         print(f"popocp: error: {error.filename or ''}: {error.strerror or error}", file=sys.stderr)
         return 2
+
+
+def _platoon(args) -> int:
+    from popocp.platoon.cli import run
+
+    return run(args)
 
 
 def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:

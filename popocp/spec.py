@@ -17,20 +17,18 @@ import warnings
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
-import jsonschema
 import numpy as np
 
 from popocp.discretize.grid import Grid, PlaneGrid
 from popocp.discretize.mol import Discretization
 from popocp.discretize.schemes import SCHEMES
-from popocp.errors import SpecError
 from popocp.expr import Expression, ExpressionError, parse_expression
-from popocp.io import apply_overrides, format_path, read_controls_csv, read_error, read_yaml
+from popocp.io import apply_overrides, read_controls_csv
 from popocp.model import PopulationModel, Transition
+from popocp.validation import failure, package_schema, read_input, validate
 
 TRANSCRIPTIONS = ("reduced", "multiple_shooting")
 """Names accepted by ``transcription.method`` (see :mod:`popocp.direct`)."""
@@ -210,18 +208,8 @@ def load(path: str | Path, settings: Mapping[str, Any] | Iterable[str] = ()) -> 
     SpecError
         For any invalid input, with file, line and key path.
     """
-    source = str(path)
-    try:
-        text = Path(path).read_text()
-    except (OSError, ValueError) as error:  # ValueError: not UTF-8, or a NUL in the path
-        raise SpecError(f"cannot read spec: {read_error(error)}", source=source) from None
-    data, lines = read_yaml(text, source)
-    data = apply_overrides(data, settings) if settings else data
+    data, lines, source = read_input(path, settings, "spec")
     return build_problem(data, source, lines)
-
-
-def _schema() -> dict:
-    return json.loads(resources.files("popocp").joinpath("schema.json").read_text())
 
 
 def build_problem(data: Any, source: str = "<spec>", lines: Mapping[tuple, int] | None = None) -> Problem:
@@ -232,24 +220,8 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[tuple, int] 
     SpecError
         For the first problem found, with its key path and line.
     """
-    lines = lines or {}
-
-    def fail(path: Iterable[str | int], message: str) -> SpecError:
-        path = tuple(path)
-        line = next((lines[path[:n]] for n in range(len(path), -1, -1) if path[:n] in lines), None)
-        return SpecError(message, source=source, path=format_path(path), line=line)
-
-    if not isinstance(data, dict):
-        raise fail((), "a spec must be a mapping of keys to values")
-    _check_plain(data, fail)
-    validator = jsonschema.Draft202012Validator(_schema())
-    errors = sorted(validator.iter_errors(data), key=lambda e: (len(e.absolute_path), list(map(str, e.absolute_path))))
-    if errors:
-        error = errors[0]
-        path = tuple(error.absolute_path)
-        if error.validator == "additionalProperties":  # point at (the line of) the first unknown key
-            path += (min(set(error.instance) - set(error.schema.get("properties", {}))),)
-        raise fail(path, _schema_message(error))
+    fail = failure(source, lines)
+    validate(data, package_schema("popocp"), fail, "a spec")
     merged = _with_defaults(data)
 
     parameters = merged.get("parameters", {})
@@ -383,46 +355,6 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[tuple, int] 
     )
     _warn_about_mass(problem)
     return problem
-
-
-def _check_plain(data: dict, fail) -> None:
-    """Reject what YAML allows but a spec never means: non-string keys, numbers that are not finite floats."""
-    stack: list[tuple[tuple, Any]] = [((), data)]
-    while stack:
-        path, value = stack.pop()
-        if isinstance(value, dict):
-            for key in value:
-                if not isinstance(key, str):
-                    raise fail((*path, str(key)), f"key {key!r} must be a string (quote it)")
-            stack.extend(((*path, k), v) for k, v in reversed(value.items()))
-        elif isinstance(value, list):
-            stack.extend(((*path, i), v) for i, v in reversed(list(enumerate(value))))
-        elif isinstance(value, int) and not isinstance(value, bool) and not abs(value) <= 1.7976931348623157e308:
-            raise fail(path, "number too large for a float")
-        elif isinstance(value, float) and not math.isfinite(value):
-            raise fail(path, f"must be a finite number, got {value}")
-
-
-def _schema_message(error: jsonschema.ValidationError) -> str:
-    if error.validator == "oneOf" and error.context:  # say what is wrong in the branch of the right type
-        specific = [e for e in error.context if not (e.validator == "type" and not e.relative_path)]
-        if specific:
-            return _schema_message(specific[0])
-        wanted = []
-        for e in error.context:
-            wanted += e.validator_value if isinstance(e.validator_value, list) else [e.validator_value]
-        return f"must be {' or '.join(dict.fromkeys(wanted))}, got {type(error.instance).__name__} {error.instance!r}"
-    if error.validator == "additionalProperties":
-        allowed = sorted(error.schema.get("properties", {}))
-        extra = sorted(set(error.instance) - set(allowed))
-        return f"unknown key {', '.join(map(repr, extra))} (allowed: {', '.join(allowed)})"
-    if error.validator == "required":
-        return error.message.replace("is a required property", "is missing (a required key)")
-    if error.validator == "type":
-        wanted = error.validator_value
-        wanted = " or ".join(wanted) if isinstance(wanted, list) else wanted
-        return f"must be {wanted}, got {type(error.instance).__name__} {error.instance!r}"
-    return error.message
 
 
 def _with_defaults(data: dict) -> dict:

@@ -12,6 +12,8 @@ import popocp
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_SPEC = ROOT / "problems" / "milutinovic_lima_2006.yaml"
+#: The density-control specs under problems/ (the platoon_*.yaml files are platoon scenarios).
+DENSITY_SPECS = sorted(p for p in (ROOT / "problems").glob("*.yaml") if not p.stem.startswith("platoon_"))
 
 
 @pytest.fixture(scope="session")

@@ -12,7 +12,7 @@ from popocp.cli import main
 from popocp.solve import evaluate, reduced_problem
 from popocp.switching import switching_times
 
-from .conftest import PAPER_SPEC, ROOT, two_state_problem
+from .conftest import DENSITY_SPECS, PAPER_SPEC, two_state_problem
 
 
 def test_switching_times_of_bang_bang_and_intermediate_intervals():
@@ -87,7 +87,7 @@ def test_cli_solve_writes_every_output_file(tmp_path):
     assert evaluate(reduced_problem(problem), controls).J == pytest.approx(summary["J"], rel=1e-12)
 
 
-@pytest.mark.parametrize("spec", sorted((ROOT / "problems").glob("*.yaml")), ids=lambda p: p.stem)
+@pytest.mark.parametrize("spec", DENSITY_SPECS, ids=lambda p: p.stem)
 def test_every_spec_solves_on_a_coarse_grid(spec):
     coarse = ["discretization.cells=30"] if "y" not in popocp.load(spec).data["domain"] else [
         "discretization.cells=10", "intervals=20"]  # in the plane: 10 × 10 cells, 100 controls

@@ -17,6 +17,8 @@ import popocp
 from popocp import Problem, SpecError, SpecWarning, build_problem
 from popocp.io import read_controls_csv, read_yaml, write_controls_csv
 
+from .conftest import DENSITY_SPECS
+
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "problems" / "milutinovic_lima_2006.yaml"
 PAPER_TEXT = PAPER.read_text()
@@ -91,7 +93,7 @@ def test_problem_is_frozen():
         problem.horizon = 4.0  # type: ignore[misc]
 
 
-@pytest.mark.parametrize("spec", sorted((ROOT / "problems").glob("*.yaml")), ids=lambda p: p.name)
+@pytest.mark.parametrize("spec", DENSITY_SPECS, ids=lambda p: p.name)
 def test_every_shipped_spec_loads_cleanly(spec):
     with warnings.catch_warnings():
         warnings.simplefilter("error")

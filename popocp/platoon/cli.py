@@ -1,0 +1,153 @@
+"""The ``popocp platoon SCENARIO`` verb: run both stages, tabulate, write logs and figures.
+
+For the scenario's own combination and each of its ``compare`` entries it
+writes into the output directory (default ``runs/<scenario name>``), every
+file atomically:
+
+* ``summary.json``, ``summary.csv``, ``summary.md``: one row per combination
+  (steady task errors, collisions, peak speeds, margins, σ_min, damping);
+* ``log-<combination>.csv``: per step and level σ_min, damping, activation
+  and task error; ``run-<combination>.npz``: all arrays of the run;
+* ``trajectories.png``, ``task_errors.png``, ``distances.png``,
+  ``conditioning.png``, ``speeds.png``, ``tracking.png`` (the scenario's own
+  combination) and ``animation.gif``.
+
+Exit codes: 0 done, 1 the scenario's own combination diverged (files are
+still written), 2 bad input (one line on stderr, raised as
+:class:`popocp.errors.SpecError` and reported by :func:`popocp.cli.main`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from popocp.platoon.simulate import Run
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``platoon`` verb to the subparsers of ``popocp``'s command line."""
+    sub = subparsers.add_parser("platoon", help="platoon kinematic control (Antonelli & Chiaverini 2006): "
+                                                "stage-1 references, stage-2 tracking, comparison, figures")
+    sub.add_argument("scenario", type=Path, help="platoon scenario (YAML)")
+    sub.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a scenario value, e.g. duration=10 or combination.method=dls")
+    sub.add_argument("-o", "--output", type=Path, help="output directory (default: runs/<scenario name>)")
+    sub.add_argument("--no-compare", action="store_true", help="run only the scenario's own combination")
+    sub.add_argument("--no-figures", action="store_true", help="skip the PNG figures and the animation")
+    sub.add_argument("--no-animation", action="store_true", help="skip the animation")
+    return sub
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the ``platoon`` verb (see the module docstring)."""
+    from popocp.io import write_atomic, write_json, write_npz
+    from popocp.platoon.scenario import load
+    from popocp.platoon.simulate import simulate
+
+    scenario = load(args.scenario, args.settings)
+    if not args.no_figures:
+        from popocp.plots import preload
+
+        preload()
+    combinations = (scenario.combination,) if args.no_compare else scenario.combinations
+    runs = []
+    for combination in combinations:
+        print(f"popocp: platoon {scenario.name}: {combination.label}", flush=True)
+        runs.append(simulate(scenario, combination))
+    directory = args.output or Path("runs") / scenario.name
+    rows = [r.summary() for r in runs]
+    table = markdown_table(rows)
+    write_json(directory / "summary.json", {
+        "scenario": scenario.name, "source": scenario.source, "duration": scenario.duration, "dt": scenario.dt,
+        "vehicles": scenario.vehicles.count, "kind": scenario.vehicles.kind,
+        "controller": scenario.tracking.controller, "levels": [entry.name for entry in scenario.levels],
+        "runs": rows,
+    })
+    write_atomic(directory / "summary.csv", csv_table(rows))
+    write_atomic(directory / "summary.md", f"# {scenario.name}\n\n{table}\n")
+    for r in runs:
+        slug = r.references.combination.slug
+        write_atomic(directory / f"log-{slug}.csv", step_log(r))
+        write_npz(directory / f"run-{slug}.npz", **arrays(r))
+    if not args.no_figures:
+        _figures(runs, directory, animation=not args.no_animation)
+    print(table)
+    print(f"written to {directory}")
+    return 0 if runs[0].references.diverged_at is None else 1
+
+
+def _figures(runs: list[Run], directory: Path, animation: bool) -> None:
+    from popocp.platoon import plots
+    from popocp.plots import save_figure
+
+    for name, make in (("trajectories", plots.plot_trajectories), ("task_errors", plots.plot_task_errors),
+                       ("distances", plots.plot_distances), ("conditioning", plots.plot_conditioning),
+                       ("speeds", plots.plot_speeds)):
+        save_figure(make(runs), directory / f"{name}.png")
+    save_figure(plots.plot_tracking(runs[0]), directory / "tracking.png")
+    if animation:
+        plots.save_animation(runs[0], directory / "animation.gif")
+
+
+def _cell(value) -> str:
+    if value is None:
+        return "–"
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def markdown_table(rows: list[dict]) -> str:
+    """The summary rows as a markdown table (``–`` where undefined)."""
+    keys = [k for k in rows[0] if k not in ("form", "method", "damping", "threshold")]
+    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    lines += ["| " + " | ".join(_cell(row[k]) for k in keys) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def csv_table(rows: list[dict]) -> str:
+    """The summary rows as CSV (empty where undefined)."""
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=list(rows[0]), lineterminator="\n")
+    writer.writeheader()
+    writer.writerows({k: ("" if v is None else v) for k, v in row.items()} for row in rows)
+    return buffer.getvalue()
+
+
+def step_log(run: Run) -> str:
+    """CSV with one row per step: ``t``, the peak reference speed, and per level σ_min, damping, activation, error."""
+    refs = run.references
+    header = ["t", "peak_reference_speed"]
+    for name in refs.names:
+        header += [f"sigma_min:{name}", f"damping:{name}", f"activation:{name}", f"error:{name}"]
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(header)
+    speed = refs.speed.max(axis=1)
+    for k, t in enumerate(refs.t):
+        row = [f"{t:.10g}", f"{speed[k]:.17g}"]
+        for j in range(len(refs.names)):
+            row += [f"{v:.17g}" for v in (refs.sigma_min[k, j], refs.damping[k, j], refs.activation[k, j],
+                                           refs.errors[k, j])]
+        writer.writerow(row)
+    return buffer.getvalue()
+
+
+def arrays(run: Run) -> dict:
+    """The arrays of a run for ``run-<combination>.npz``."""
+    refs = run.references
+    return {
+        "t": refs.t, "levels": np.array(refs.names),
+        "reference_position": refs.position, "reference_velocity": refs.velocity,
+        "vehicle_state": np.stack([tr.state for tr in run.tracks], axis=1),
+        "vehicle_command": np.stack([tr.command for tr in run.tracks], axis=1),
+        "tracking_error": run.tracking_error, "task_error": refs.errors, "activation": refs.activation,
+        "sigma_min": refs.sigma_min, "damping": refs.damping,
+    }

@@ -1,0 +1,107 @@
+"""Checks shared by every YAML input (problem specs, platoon scenarios): one-line errors with file, line, key path.
+
+:func:`failure` makes the error factory of one file; :func:`validate` rejects
+what YAML allows but a spec never means and then checks a JSON schema,
+reporting the first problem (the shallowest path) in words.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Iterable, Mapping
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+
+from popocp.errors import SpecError
+from popocp.io import apply_overrides, format_path, read_error, read_yaml
+
+Fail = Callable[[Iterable[str | int], str], SpecError]
+
+
+def read_input(path: str | Path, settings: Mapping[str, Any] | Iterable[str], what: str) -> tuple[Any, dict, str]:
+    """``(data, lines, source)`` of a YAML file with ``key.path=value`` settings applied; unreadable → SpecError."""
+    source = str(path)
+    try:
+        text = Path(path).read_text()
+    except (OSError, ValueError) as error:  # ValueError: not UTF-8, or a NUL in the path
+        raise SpecError(f"cannot read {what}: {read_error(error)}", source=source) from None
+    data, lines = read_yaml(text, source)
+    if settings and isinstance(data, dict):
+        data = apply_overrides(data, settings)
+    return data, lines, source
+
+
+def package_schema(package: str) -> dict:
+    """The ``schema.json`` shipped in ``package``."""
+    return json.loads(resources.files(package).joinpath("schema.json").read_text())
+
+
+def failure(source: str, lines: Mapping[tuple, int] | None) -> Fail:
+    """``fail(path, message)``: a :class:`SpecError` at the line of ``path`` (or of its nearest parent)."""
+    lines = lines or {}
+
+    def fail(path: Iterable[str | int], message: str) -> SpecError:
+        path = tuple(path)
+        line = next((lines[path[:n]] for n in range(len(path), -1, -1) if path[:n] in lines), None)
+        return SpecError(message, source=source, path=format_path(path), line=line)
+
+    return fail
+
+
+def validate(data: Any, schema: dict, fail: Fail, what: str = "a spec") -> None:
+    """Raise the first problem of ``data`` against ``schema`` (after :func:`check_plain`)."""
+    if not isinstance(data, dict):
+        raise fail((), f"{what} must be a mapping of keys to values")
+    check_plain(data, fail)
+    errors = sorted(jsonschema.Draft202012Validator(schema).iter_errors(data),
+                    key=lambda e: (len(e.absolute_path), list(map(str, e.absolute_path))))
+    if errors:
+        error = errors[0]
+        path = tuple(error.absolute_path)
+        if error.validator == "additionalProperties":  # point at (the line of) the first unknown key
+            path += (min(set(error.instance) - set(error.schema.get("properties", {}))),)
+        raise fail(path, schema_message(error))
+
+
+def check_plain(data: dict, fail) -> None:
+    """Reject what YAML allows but a spec never means: non-string keys, numbers that are not finite floats."""
+    stack: list[tuple[tuple, Any]] = [((), data)]
+    while stack:
+        path, value = stack.pop()
+        if isinstance(value, dict):
+            for key in value:
+                if not isinstance(key, str):
+                    raise fail((*path, str(key)), f"key {key!r} must be a string (quote it)")
+            stack.extend(((*path, k), v) for k, v in reversed(value.items()))
+        elif isinstance(value, list):
+            stack.extend(((*path, i), v) for i, v in reversed(list(enumerate(value))))
+        elif isinstance(value, int) and not isinstance(value, bool) and not abs(value) <= 1.7976931348623157e308:
+            raise fail(path, "number too large for a float")
+        elif isinstance(value, float) and not math.isfinite(value):
+            raise fail(path, f"must be a finite number, got {value}")
+
+
+def schema_message(error: jsonschema.ValidationError) -> str:
+    if error.validator == "oneOf" and error.context:  # say what is wrong in the branch of the right type
+        specific = [e for e in error.context if not (e.validator == "type" and not e.relative_path)]
+        if specific:
+            return schema_message(specific[0])
+        wanted = []
+        for e in error.context:
+            wanted += e.validator_value if isinstance(e.validator_value, list) else [e.validator_value]
+        return f"must be {' or '.join(dict.fromkeys(wanted))}, got {type(error.instance).__name__} {error.instance!r}"
+    if error.validator == "additionalProperties":
+        allowed = sorted(error.schema.get("properties", {}))
+        extra = sorted(set(error.instance) - set(allowed))
+        return f"unknown key {', '.join(map(repr, extra))} (allowed: {', '.join(allowed)})"
+    if error.validator == "required":
+        return error.message.replace("is a required property", "is missing (a required key)")
+    if error.validator == "type":
+        wanted = error.validator_value
+        wanted = " or ".join(wanted) if isinstance(wanted, list) else wanted
+        return f"must be {wanted}, got {type(error.instance).__name__} {error.instance!r}"
+    return error.message

@@ -1,0 +1,201 @@
+"""The platoon's two stages, its scenarios and the ``popocp platoon`` verb (issue 9)."""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import math
+import multiprocessing
+import warnings
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from popocp import SpecError, cli
+from popocp.platoon.scenario import Combination, build_scenario, load
+from popocp.platoon.simulate import references, simulate
+from popocp.platoon.vehicles import Holonomic, Kanayama, LookAhead, track
+
+ROOT = Path(__file__).resolve().parents[1]
+PATH = ROOT / "problems" / "platoon_path.yaml"
+SINGULARITY = ROOT / "problems" / "platoon_singularity.yaml"
+SHORT = ("duration=6", "snapshots=[0, 3, 6]")
+
+
+def _digest(scenario_file: str, settings: tuple[str, ...], vehicle: int) -> tuple[int, str, str]:
+    """Vehicle ``vehicle``'s on-board copy of stage 1: from the scenario file alone, in its own process."""
+    refs = references(load(scenario_file, settings))
+    whole = hashlib.sha256(refs.position.tobytes() + refs.velocity.tobytes()).hexdigest()
+    own = hashlib.sha256(b"".join(a.tobytes() for a in refs.vehicle(vehicle))).hexdigest()
+    return vehicle, whole, own
+
+
+def test_stage1_copies_agree_bitwise():
+    """Every vehicle's copy of stage 1, each run in a fresh process, yields the same bits as a central run."""
+    scenario = load(PATH, SHORT)
+    central = references(scenario)
+    expected = hashlib.sha256(central.position.tobytes() + central.velocity.tobytes()).hexdigest()
+    n = scenario.vehicles.count
+    with ProcessPoolExecutor(max_workers=2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        copies = list(pool.map(_digest, [str(PATH)] * n, [SHORT] * n, range(n)))
+    assert [whole for _, whole, _ in copies] == [expected] * n
+    for vehicle, _, own in copies:
+        position, velocity = central.vehicle(vehicle)
+        assert own == hashlib.sha256(position.tobytes() + velocity.tobytes()).hexdigest()
+
+
+def test_stage1_never_reads_the_vehicles():
+    """Changing the vehicles' controller changes where they go, not one bit of the references."""
+    scenario = load(PATH, SHORT)
+    sluggish = scenario.with_settings(["tracking.gain=0.2", "tracking.lookahead=0.5"])
+    first, second = simulate(scenario), simulate(sluggish)
+    assert not np.allclose(first.positions, second.positions)
+    assert first.references.position.tobytes() == second.references.position.tobytes()
+    assert first.references.velocity.tobytes() == second.references.velocity.tobytes()
+
+
+def _circle(speed: float, radius: float = 2.0, duration: float = 30.0, dt: float = 0.01):
+    """A circular reference at constant ``speed``: times, positions, velocities."""
+    t = np.arange(round(duration / dt) + 1) * dt
+    rate = speed / radius
+    position = radius * np.column_stack([np.cos(rate * t), np.sin(rate * t)])
+    velocity = speed * np.column_stack([-np.sin(rate * t), np.cos(rate * t)])
+    return t, position, velocity
+
+
+CONTROLLERS = {
+    "holonomic": (Holonomic(gain=1.5, max_speed=1.0), np.array([2.5, -0.5])),
+    "lookahead": (LookAhead(1.0, 1.5, gain=1.5, distance=0.2), np.array([2.5, -0.5, 0.0])),
+    "kanayama": (Kanayama(1.0, 1.5, kx=1.0, ky=4.0, ktheta=2.0), np.array([2.5, -0.5, 0.0])),
+}
+
+
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_tracker_converges_to_a_moving_reference_within_its_limits(name):
+    controller, initial = CONTROLLERS[name]
+    t, position, velocity = _circle(speed=0.6)
+    run = track(controller, initial, t, position, velocity)
+    assert run.error[0] > 0.4
+    assert np.max(run.error[t > 20]) < 1e-3
+    _assert_within_limits(controller, run.command)
+
+
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_tracker_saturates_a_reference_faster_than_its_limits(name):
+    controller, initial = CONTROLLERS[name]
+    t, position, velocity = _circle(speed=3.0, duration=5.0)
+    run = track(controller, initial, t, position, velocity)
+    _assert_within_limits(controller, run.command)
+    assert np.max(run.speed) == pytest.approx(controller.max_speed)
+    assert np.max(run.error) > 1.0  # it cannot keep up
+
+
+def _assert_within_limits(controller, command: np.ndarray) -> None:
+    tolerance = 1e-12
+    if isinstance(controller, Holonomic):
+        assert np.all(np.hypot(*command.T) <= controller.max_speed + tolerance)
+    else:
+        assert np.all(np.abs(command[:, 0]) <= controller.max_speed + tolerance)
+        assert np.all(np.abs(command[:, 1]) <= controller.max_turn_rate + tolerance)
+
+
+def test_damped_solution_stays_bounded_where_the_undamped_one_blows_up():
+    """Vehicles on a line, an obstacle against the barycenter motion: undamped inverses blow up, damped do not."""
+    scenario = load(SINGULARITY, ["duration=8"])
+    limit = scenario.vehicles.max_speed
+    for form in ("nakamura", "singularity_robust"):
+        undamped = references(scenario, Combination(form, "pinv", 0.0, 0.1))
+        assert np.max(undamped.speed) > 1e3 * limit
+        for method in ("dls", "filtered"):
+            damped = references(scenario, Combination(form, method, 0.1, 0.1))
+            assert damped.diverged_at is None and np.all(np.isfinite(damped.position))
+            assert np.max(damped.speed) < 10 * limit
+            assert np.nanmin(damped.sigma_min[:, damped.names.index("variance")]) == 0.0  # singular at the start
+            assert np.max(damped.damping) == pytest.approx(0.1)
+
+
+def test_levels_follow_the_default_priorities():
+    scenario = load(PATH)
+    assert [entry.name for entry in scenario.levels] == ["obstacle[0]", "obstacle[1]", "vehicles", "barycenter",
+                                                         "variance"]
+    data = yaml.safe_load(PATH.read_text())
+    data["tasks"][3]["priority"] = 1  # variance before everything else; ties keep the listed order
+    assert [entry.name for entry in build_scenario(data).levels][:2] == ["obstacle[0]", "obstacle[1]"]
+    assert [entry.name for entry in build_scenario(data).levels][3] == "variance"
+
+
+@pytest.mark.parametrize("change, where, message", [
+    (lambda d: d["vehicles"].update(max_sped=1.0), "vehicles.max_sped", "unknown key 'max_sped'"),
+    (lambda d: d["combination"].update(form="classic"), "combination.form", "unknown form 'classic'"),
+    (lambda d: d["vehicles"].update(headings=[0.0]), "vehicles.headings", "one heading per vehicle"),
+    (lambda d: d["tasks"][2]["path"]["waypoints"][2].update(t=1), "tasks[2].path.waypoints[2].t", "must increase"),
+    (lambda d: d["tracking"].update(controller="proportional"), "tracking.controller", "not a controller for unicycle"),
+    (lambda d: d.update(dt=0.03), "dt", "whole number of steps"),
+])
+def test_bad_scenarios_name_the_key(change, where, message):
+    data = yaml.safe_load(PATH.read_text())
+    change(data)
+    with pytest.raises(SpecError) as error:
+        build_scenario(data, "s.yaml")
+    assert error.value.path == where and message in error.value.reason
+
+
+@pytest.fixture
+def in_tmp(monkeypatch, tmp_path):
+    """main() replaces warnings.showwarning; undo it. Run in tmp_path with a headless backend."""
+    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    monkeypatch.chdir(tmp_path)
+    return tmp_path
+
+
+FIGURES = ("trajectories.png", "task_errors.png", "distances.png", "conditioning.png", "speeds.png", "tracking.png",
+           "animation.gif")
+
+
+@pytest.mark.parametrize("scenario, settings", [(PATH, ("duration=10", "snapshots=[0, 5, 10]", "frames=10")),
+                                                (SINGULARITY, ("duration=8", "frames=10"))])
+def test_cli_writes_every_output(in_tmp, capsys, scenario, settings):
+    from PIL import Image
+
+    argv = ["platoon", str(scenario), "-o", "out"] + [f"--set={s}" for s in settings]
+    assert cli.main(argv) == 0
+    out = in_tmp / "out"
+    summary = json.loads((out / "summary.json").read_text())
+    loaded = load(scenario, settings)
+    assert [row["combination"] for row in summary["runs"]] == [c.label for c in loaded.combinations]
+    assert summary["levels"] == [entry.name for entry in loaded.levels]
+    for name in FIGURES + ("summary.csv", "summary.md"):
+        assert (out / name).stat().st_size > 0, name
+    assert Image.open(out / "animation.gif").n_frames == 10
+    with open(out / "summary.csv") as handle:
+        assert len(list(csv.DictReader(handle))) == len(loaded.combinations)
+    for combination in loaded.combinations:
+        with open(out / f"log-{combination.slug}.csv") as handle:
+            rows = list(csv.DictReader(handle))
+        run = np.load(out / f"run-{combination.slug}.npz")
+        assert len(rows) == len(run["t"]) and len(run["t"]) <= loaded.steps + 1
+        for entry in loaded.levels:
+            assert {f"sigma_min:{entry.name}", f"damping:{entry.name}"} <= set(rows[0])
+    assert not list(out.glob(".*.tmp"))
+    table = capsys.readouterr().out
+    assert "| combination |" in table and "written to out" in table
+    if scenario == SINGULARITY:
+        diverged = {row["combination"]: row["diverged_at"] for row in summary["runs"]}
+        assert diverged["nakamura/pinv"] is not None and diverged[loaded.combination.label] is None
+        assert all(math.isfinite(row["peak_reference_speed"]) for row in summary["runs"] if row["diverged_at"] is None)
+
+
+def test_cli_bad_scenario_key_exits_2_with_one_line(in_tmp, capsys):
+    bad = in_tmp / "bad.yaml"
+    bad.write_text(PATH.read_text().replace("max_speed: 1.2", "max_sped: 1.2"))
+    line = next(n for n, text in enumerate(bad.read_text().splitlines(), 1) if "max_sped" in text)
+    assert cli.main(["platoon", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert err.startswith(f"popocp: error: {bad}:{line}: vehicles.max_sped: unknown key 'max_sped'")
+    assert not (in_tmp / "runs").exists()
