@@ -1,5 +1,5 @@
 # A platoon of 6 unicycles (Antonelli & Chiaverini 2006, issue 9): the barycenter follows a path,
-# the platoon shrinks its spread across the path to pass through the 2 m gap between two
+# the platoon shrinks its spread across the path to pass through the 1.4 m gap between two
 # obstacles, then expands again. Stage 1 integrates the reference positions from the task
 # references alone; each unicycle tracks its own reference with a look-ahead-point controller.
 name: platoon_path
@@ -15,8 +15,8 @@ vehicles:
   max_speed: 1.2       # m/s
   max_turn_rate: 2.5   # rad/s
 obstacles:
-  - {center: [12, 2.2], radius: 1.2}
-  - {center: [12, -2.2], radius: 1.2}
+  - {center: [12, 1.9], radius: 1.2}
+  - {center: [12, -1.9], radius: 1.2}
 tasks:                 # priority: avoidance (1) > barycenter (2) > shape (3), the default
   - kind: obstacle_avoidance
     gain: 2.0
@@ -47,6 +47,10 @@ combination:
   method: filtered
   damping: 0.1
   threshold: 0.05
+compare:               # the margin falls below the avoidance threshold, so the forms differ
+  - {form: nakamura}
+  - {form: null_space}
+  - {method: dls}
 tracking:
   controller: lookahead
   gain: 1.5

@@ -155,7 +155,7 @@ def test_filtered_equals_pinv_when_all_singular_values_exceed_threshold():
 
 def test_filtered_damping_decreases_continuously_to_zero_at_threshold():
     lam_max, eps = 0.2, 0.1
-    sigmas = np.linspace(0.0, 0.15, 301)
+    sigmas = np.linspace(0.0, 0.15, 301)[1:]
     used, gains = [], []
     for sigma in sigmas:
         inversion = pinv.invert(np.diag([1.0, sigma]), "filtered", damping=lam_max, threshold=eps)
@@ -164,13 +164,16 @@ def test_filtered_damping_decreases_continuously_to_zero_at_threshold():
         gains.append(inversion.matrix[1, 1])
     used, gains = np.array(used), np.array(gains)
     np.testing.assert_allclose(used, lam_max * np.sqrt(np.clip(1 - (sigmas / eps) ** 2, 0, None)), rtol=1e-12)
-    assert used[0] == pytest.approx(lam_max) and np.all(used[sigmas >= eps] == 0.0)
+    assert used[0] == pytest.approx(lam_max, rel=1e-4) and np.all(used[sigmas >= eps] == 0.0)
     assert np.all(np.diff(used) <= 0)
     # f(σ) = σ/(σ² + λ(σ)²) is continuous across σ = ε (where it equals 1/ε) and is 1/σ beyond
     delta = 1e-9
     below, above = (pinv.invert(np.diag([1.0, eps + d]), "filtered", lam_max, eps).matrix[1, 1] for d in (-delta, delta))
     assert abs(below - 1 / eps) < 1e-5 and abs(above - 1 / eps) < 1e-5
     np.testing.assert_allclose(gains[sigmas >= eps], 1 / sigmas[sigmas >= eps], rtol=1e-12)
+    # an exact zero is below the rank tolerance: not inverted, not logged
+    zero = pinv.invert(np.diag([1.0, 0.0]), "filtered", lam_max, eps)
+    assert (zero.sigma_min, zero.damping, zero.rank) == (1.0, 0.0, 1) and zero.matrix[1, 1] == 0.0
     # only the small singular direction is damped
     np.testing.assert_allclose(pinv.invert(np.diag([1.0, 0.05]), "filtered", 0.2, 0.1).matrix[0, 0], 1.0, rtol=1e-15)
 
@@ -182,12 +185,19 @@ def test_filtered_damping_decreases_continuously_to_zero_at_threshold():
         ((np.ones(3),), "2-D"),
         ((np.array([[1.0, np.nan]]),), "finite"),
         ((np.eye(2), "dls", -0.1), "damping"),
-        ((np.eye(2), "filtered", 0.1, 0.0), "threshold"),
+        ((np.eye(2), "filtered", 0.1, 0.0), "threshold > 0"),
+        ((np.eye(2), "pinv", 0.1, np.inf), "threshold"),
     ],
 )
 def test_invert_rejects_bad_input(args, message):
     with pytest.raises(ValueError, match=message):
         pinv.invert(*args)
+
+
+@pytest.mark.parametrize("method", ["pinv", "dls"])
+def test_threshold_zero_is_fine_for_methods_that_ignore_it(method):
+    inversion = pinv.invert(np.diag([2.0, 0.5]), method, 0.1, 0.0)
+    np.testing.assert_allclose(inversion.matrix, pinv.invert(np.diag([2.0, 0.5]), method, 0.1, 0.1).matrix)
 
 
 # --- projectors -----------------------------------------------------------------------------------
@@ -252,22 +262,46 @@ def test_null_space_equals_augmented_form_with_orthogonal_levels_only():
 
 
 @pytest.mark.parametrize("form", priority.FORMS)
-@pytest.mark.parametrize("method", ["pinv", "filtered"])
+@pytest.mark.parametrize("method", ["pinv", "filtered", "dls"])
 def test_lower_priority_task_leaves_higher_task_rate_unchanged(form, method):
     rng = np.random.default_rng(10)
     positions = random_positions(10)
     top = priority.level_from_task(tasks.Barycenter().evaluate(positions), [1.0, -2.0], 1.0)
     alone = combine([top], form, method).velocity
-    np.testing.assert_allclose(top.jacobian @ alone, top.reference, atol=1e-12)
+    if method != "dls":  # dls damps even a well-conditioned level: J1 v1 ≈ v1 only
+        np.testing.assert_allclose(top.jacobian @ alone, top.reference, atol=1e-12)
     variance = priority.level_from_task(tasks.Variance().evaluate(positions), [0.2, 9.0], 2.0)
     conflicting = Level(rng.normal(size=(4, 2 * N)), rng.normal(size=4))
     for lower in ([variance], [variance, conflicting], [conflicting, variance]):
         velocity = combine([top, *lower], form, method).velocity
-        np.testing.assert_allclose(top.jacobian @ velocity, top.reference, atol=1e-12)
+        np.testing.assert_allclose(top.jacobian @ velocity, top.jacobian @ alone, atol=1e-12)
         assert np.linalg.norm(velocity - alone) > 1e-3
 
 
-def test_singularity_robust_second_level_tracked_when_feasible():
+@pytest.mark.parametrize("method", ["pinv", "filtered", "dls"])
+def test_projectors_are_undamped_whatever_the_method(method):
+    """Chiaverini (1997): J1 N1 = 0 with damped task inverses too, so strict priority holds."""
+    rng = np.random.default_rng(13)
+    first = Level(rng.normal(size=(2, 12)) * [[1.0], [1e-3]], rng.normal(size=2))  # nearly singular level
+    second = Level(rng.normal(size=(3, 12)), rng.normal(size=3))
+    third = Level(rng.normal(size=(2, 12)), rng.normal(size=2))
+    n1 = projector(first.jacobian)
+    assert np.max(np.abs(first.jacobian @ n1)) < 1e-12
+    np.testing.assert_allclose(n1 @ n1, n1, atol=1e-12)
+    for form in priority.FORMS:
+        one = combine([first], form, method, damping=0.1, threshold=0.1).velocity
+        for lower in ([second], [second, third]):
+            velocity = combine([first, *lower], form, method, damping=0.1, threshold=0.1).velocity
+            np.testing.assert_allclose(first.jacobian @ velocity, first.jacobian @ one, atol=1e-12)
+    # the activation-weighted projector shares the code of the public one
+    h = np.array([1.0, 0.3])
+    weighted = projector(first.jacobian, h)
+    scaled = h[:, None] * first.jacobian
+    np.testing.assert_allclose(weighted, np.eye(12) - np.linalg.pinv(scaled) @ (h[:, None] * scaled), atol=1e-9)
+
+
+def test_nakamura_second_level_tracked_when_feasible():
+    """With compatible dimensions (2 + 3 ≤ 12) and Moore–Penrose, the classic form tracks both levels exactly."""
     rng = np.random.default_rng(11)
     first = Level(rng.normal(size=(2, 12)), rng.normal(size=2))
     second = Level(rng.normal(size=(3, 12)), rng.normal(size=3))
@@ -276,6 +310,20 @@ def test_singularity_robust_second_level_tracked_when_feasible():
         np.testing.assert_allclose(first.jacobian @ velocity, first.reference, atol=1e-12)
     nakamura = combine([first, second], "nakamura", "pinv").velocity
     np.testing.assert_allclose(second.jacobian @ nakamura, second.reference, atol=1e-11)
+
+
+def test_tiny_activations_are_dropped_and_structural_rank_is_not_logged():
+    positions = random_positions(14)
+    obstacle = Level(np.eye(2, 2 * N), np.ones(2), np.array([1e-140, 1.0]))
+    formation = tasks.Formation(np.random.default_rng(14).normal(size=(N, 2)))
+    shape = priority.level_from_task(formation.evaluate(positions), formation.desired, 1.0)
+    assert np.linalg.matrix_rank(shape.jacobian) == 2 * N - 2
+    for form in priority.FORMS:
+        step = combine([obstacle, shape], form, "filtered")
+        assert step.sigma_min[0] == pytest.approx(1.0)  # the 1e-140 row is not there
+        assert step.sigma_min[1] > 1e-3  # not the structural zeros of the formation Jacobian
+    gone = combine([Level(np.eye(2, 2 * N), np.ones(2), 1e-7)], "singularity_robust", "pinv")
+    assert np.isnan(gone.sigma_min[0]) and np.all(gone.velocity == 0.0)
 
 
 # --- damping near the variance singularity --------------------------------------------------------

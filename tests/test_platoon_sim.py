@@ -23,6 +23,7 @@ from popocp.platoon.vehicles import Holonomic, Kanayama, LookAhead, track
 ROOT = Path(__file__).resolve().parents[1]
 PATH = ROOT / "problems" / "platoon_path.yaml"
 SINGULARITY = ROOT / "problems" / "platoon_singularity.yaml"
+CONFLICT = ROOT / "problems" / "platoon_conflict.yaml"
 SHORT = ("duration=6", "snapshots=[0, 3, 6]")
 
 
@@ -114,8 +115,24 @@ def test_damped_solution_stays_bounded_where_the_undamped_one_blows_up():
             damped = references(scenario, Combination(form, method, 0.1, 0.1))
             assert damped.diverged_at is None and np.all(np.isfinite(damped.position))
             assert np.max(damped.speed) < 10 * limit
-            assert np.nanmin(damped.sigma_min[:, damped.names.index("variance")]) == 0.0  # singular at the start
+            # nearly singular once nudged off the line (the exact zero row at the start is not inverted, not logged)
+            assert np.nanmin(damped.sigma_min[:, damped.names.index("variance")]) < 1e-3
             assert np.max(damped.damping) == pytest.approx(0.1)
+
+
+def test_conflicting_tasks_blow_up_the_classic_form_only():
+    """Full-rank tasks in conflict (an algorithmic singularity): (J2 N1)^+ blows up, J2^+ does not."""
+    scenario = load(CONFLICT, ["duration=12"])
+    limit = scenario.vehicles.max_speed
+    speed = {(form, method): np.max(references(scenario, Combination(form, method, 0.1, 0.1)).speed)
+             for form in ("nakamura", "singularity_robust") for method in ("pinv", "dls", "filtered")}
+    assert speed["nakamura", "pinv"] > 1e4 * speed["singularity_robust", "pinv"]
+    assert speed["singularity_robust", "pinv"] < limit
+    for form in ("nakamura", "singularity_robust"):
+        for method in ("dls", "filtered"):
+            assert speed[form, method] < 5 * limit
+    run = simulate(scenario)
+    assert run.collisions() == 0 and np.min(run.obstacle_margin()) > 0.2
 
 
 def test_levels_follow_the_default_priorities():
@@ -199,3 +216,43 @@ def test_cli_bad_scenario_key_exits_2_with_one_line(in_tmp, capsys):
     assert err.count("\n") == 1 and "Traceback" not in err
     assert err.startswith(f"popocp: error: {bad}:{line}: vehicles.max_sped: unknown key 'max_sped'")
     assert not (in_tmp / "runs").exists()
+
+
+def test_avoidance_width_reaches_the_task():
+    default = load(PATH)
+    changed = load(PATH, ["tasks[0].width=0.2", "tasks[1].width=0.9"])
+    widths = {entry.name: entry.task.width for entry in changed.levels if entry.avoidance}
+    assert widths == {"obstacle[0]": 0.2, "obstacle[1]": 0.2, "vehicles": 0.9}
+    assert all(entry.task.width == 0.5 for entry in default.levels if entry.avoidance)
+
+
+@pytest.mark.parametrize("method", ["pinv", "dls"])
+def test_threshold_zero_is_accepted_where_it_is_ignored(method):
+    scenario = load(SINGULARITY, ["duration=0.2", f"combination.method={method}", "combination.threshold=0",
+                                  "compare=[{form: nakamura}]"])
+    assert [c.threshold for c in scenario.combinations] == [0.0, 0.0]
+    assert references(scenario).diverged_at is None
+
+
+def test_inherited_bad_threshold_blames_the_key_written(in_tmp, capsys):
+    with pytest.raises(SpecError) as error:
+        load(SINGULARITY, ["combination.method=pinv", "combination.threshold=0"])  # compare[2] is filtered
+    assert error.value.path == "combination.threshold" and "compare[2]" in error.value.reason
+    with pytest.raises(SpecError) as error:
+        load(SINGULARITY, ["compare[2].threshold=0"])
+    assert error.value.path == "compare[2].threshold"
+    assert cli.main(["platoon", str(SINGULARITY), "--set=combination.method=pinv",
+                     "--set=combination.threshold=0"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err and "combination.threshold" in err
+
+
+def test_snapshots_after_the_end_are_dropped_with_a_note(in_tmp, capsys):
+    scenario = load(PATH, ["duration=5"])
+    assert scenario.snapshots == (0.0,) and "10, 20, 28, 40" in scenario.notes[0]
+    assert load(PATH).notes == ()
+    argv = ["platoon", str(PATH), "--set=duration=5", "--no-compare", "--no-animation", "-o", "out"]
+    assert cli.main(argv) == 0
+    assert "dropped" in (in_tmp / "out" / "summary.md").read_text()
+    assert json.loads((in_tmp / "out" / "summary.json").read_text())["notes"] == list(scenario.notes)
+    assert "note: snapshots after the end" in capsys.readouterr().out

@@ -5,7 +5,8 @@ writes into the output directory (default ``runs/<scenario name>``), every
 file atomically:
 
 * ``summary.json``, ``summary.csv``, ``summary.md``: one row per combination
-  (steady task errors, collisions, peak speeds, margins, σ_min, damping);
+  (steady task errors, collisions, peak speeds, margins, σ_min, damping),
+  followed by notes (e.g. snapshot times after the end, which are dropped);
 * ``log-<combination>.csv``: per step and level σ_min, damping, activation
   and task error; ``run-<combination>.npz``: all arrays of the run;
 * ``trajectories.png``, ``task_errors.png``, ``distances.png``,
@@ -68,10 +69,11 @@ def run(args: argparse.Namespace) -> int:
         "scenario": scenario.name, "source": scenario.source, "duration": scenario.duration, "dt": scenario.dt,
         "vehicles": scenario.vehicles.count, "kind": scenario.vehicles.kind,
         "controller": scenario.tracking.controller, "levels": [entry.name for entry in scenario.levels],
-        "runs": rows,
+        "notes": list(scenario.notes), "runs": rows,
     })
     write_atomic(directory / "summary.csv", csv_table(rows))
-    write_atomic(directory / "summary.md", f"# {scenario.name}\n\n{table}\n")
+    notes = "".join(f"\nNote: {note}.\n" for note in scenario.notes)
+    write_atomic(directory / "summary.md", f"# {scenario.name}\n\n{table}\n{notes}")
     for r in runs:
         slug = r.references.combination.slug
         write_atomic(directory / f"log-{slug}.csv", step_log(r))
@@ -79,6 +81,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_figures:
         _figures(runs, directory, animation=not args.no_animation)
     print(table)
+    for note in scenario.notes:
+        print(f"note: {note}")
     print(f"written to {directory}")
     return 0 if runs[0].references.diverged_at is None else 1
 

@@ -29,6 +29,13 @@ References
 The formulas are the standard published ones.  Our choices: Chiaverini (1997) damps only the
 smallest singular value; here every singular value below ``ε`` gets its own damping ``λ(σ_i)``
 (identical when a single one is below ``ε``), and the reported ``damping`` is ``λ(σ_min)``.
+
+What is logged as ``σ_min`` (our choice): the smallest singular value *above the rank tolerance*
+``σ_i > RCOND·σ_1`` (``RCOND = 1e-12``), i.e. the smallest one that the Moore–Penrose inverse
+inverts.  Exact rank deficiencies -- a formation Jacobian has rank ``2n − 2`` by construction, a
+variance row is exactly zero while all vehicles share a coordinate -- are not inverted by any of
+the three methods (``f(0) = 0``) and would otherwise pin the log at ``0``; a *small but non-zero*
+singular value, which is what makes an undamped inverse blow up, is logged.
 Because ``f`` is continuous on ``[0, ∞)`` with ``f(0) = 0`` for ``dls`` and ``filtered``
 (``λ > 0``), those inverses are continuous functions of ``J``; Moore–Penrose is not.
 """
@@ -53,15 +60,19 @@ class Inversion:
     matrix
         ``J^#``, shape ``(columns(J), rows(J))``.
     sigma_min
-        Smallest of the ``min(m, n)`` singular values of ``J`` (``inf`` for an empty ``J``).
+        Smallest singular value of ``J`` above the rank tolerance ``RCOND·σ_max`` (module
+        docstring); ``0`` for a zero ``J``, ``inf`` for an empty one.
     damping
         The damping ``λ`` used: ``0`` for ``pinv``; ``λ`` for ``dls``; ``λ(σ_min)`` for
         ``filtered`` (``0`` when ``σ_min ≥ ε``).
+    rank
+        Number of singular values above the rank tolerance.
     """
 
     matrix: np.ndarray
     sigma_min: float
     damping: float
+    rank: int = 0
 
 
 def filtered_damping(sigma: np.ndarray | float, damping: float, threshold: float) -> np.ndarray:
@@ -99,7 +110,7 @@ def invert(jacobian: np.ndarray, method: str = "filtered", damping: float = 0.1,
     damping
         ``λ`` for ``'dls'``, ``λ_max`` for ``'filtered'``; ignored by ``'pinv'``.  Must be ``≥ 0``.
     threshold
-        ``ε`` for ``'filtered'``; must be ``> 0``.
+        ``ε`` for ``'filtered'``, where it must be ``> 0``; ignored by ``'pinv'`` and ``'dls'``.
 
     Returns
     -------
@@ -109,26 +120,28 @@ def invert(jacobian: np.ndarray, method: str = "filtered", damping: float = 0.1,
     Raises
     ------
     ValueError
-        For an unknown method, a non-2-D or non-finite ``J``, negative damping or non-positive threshold.
+        For an unknown method, a non-2-D or non-finite ``J``, negative damping or non-positive threshold for ``'filtered'``.
     """
     matrix = _checked_matrix(jacobian)
     check_options(method, damping, threshold)
     if matrix.size == 0:
-        return Inversion(np.zeros(matrix.shape[::-1]), math.inf, 0.0)
+        return Inversion(np.zeros(matrix.shape[::-1]), math.inf, 0.0, 0)
     u, sigma, vt = np.linalg.svd(matrix, full_matrices=False)
-    gain, used = _filter(sigma, method, damping, threshold)
-    return Inversion((vt.T * gain) @ u.T, float(sigma[-1]), used)
+    rank = int(np.sum(sigma > RCOND * sigma[0])) if sigma[0] > 0 else 0
+    logged = float(sigma[rank - 1]) if rank else 0.0
+    gain = _filter(sigma, method, damping, threshold, rank)
+    used = 0.0 if method == "pinv" else damping if method == "dls" else float(filtered_damping(logged, damping, threshold))
+    return Inversion((vt.T * gain) @ u.T, logged, used, rank)
 
 
-def _filter(sigma: np.ndarray, method: str, damping: float, threshold: float) -> tuple[np.ndarray, float]:
-    """The factors ``f(σ_i)`` of ``J^# = Σ f(σ_i) v_i u_iᵀ`` and the reported damping."""
+def _filter(sigma: np.ndarray, method: str, damping: float, threshold: float, rank: int) -> np.ndarray:
+    """The factors ``f(σ_i)`` of ``J^# = Σ f(σ_i) v_i u_iᵀ`` (``rank`` of the ``σ_i`` are above the tolerance)."""
     if method == "pinv":
-        keep = sigma > RCOND * sigma[0]
-        return np.divide(1.0, sigma, out=np.zeros_like(sigma), where=keep), 0.0
+        keep = np.arange(sigma.size) < rank
+        return np.divide(1.0, sigma, out=np.zeros_like(sigma), where=keep)
     lam = np.full_like(sigma, damping) if method == "dls" else filtered_damping(sigma, damping, threshold)
     denominator = sigma**2 + lam**2
-    gain = np.divide(sigma, denominator, out=np.zeros_like(sigma), where=denominator > 0)
-    return gain, float(lam[-1])
+    return np.divide(sigma, denominator, out=np.zeros_like(sigma), where=denominator > 0)
 
 
 def _checked_matrix(jacobian: np.ndarray) -> np.ndarray:
@@ -141,10 +154,15 @@ def _checked_matrix(jacobian: np.ndarray) -> np.ndarray:
 
 
 def check_options(method: str, damping: float, threshold: float) -> None:
-    """Raise ``ValueError`` unless ``method`` is one of :data:`METHODS`, ``damping ≥ 0`` and ``threshold > 0``."""
+    """Raise ``ValueError`` unless ``method`` is one of :data:`METHODS`, ``damping ≥ 0`` and ``threshold`` is finite.
+
+    ``threshold`` (``ε``) must moreover be ``> 0`` for ``'filtered'``, the only method that uses it.
+    """
     if method not in METHODS:
         raise ValueError(f"unknown inversion method {method!r}; allowed: {', '.join(METHODS)}")
     if not (math.isfinite(damping) and damping >= 0):
         raise ValueError(f"damping must be a finite number >= 0, got {damping}")
-    if not (math.isfinite(threshold) and threshold > 0):
-        raise ValueError(f"threshold must be a finite number > 0, got {threshold}")
+    if not math.isfinite(threshold):
+        raise ValueError(f"threshold must be a finite number, got {threshold}")
+    if method == "filtered" and not threshold > 0:
+        raise ValueError(f"the filtered method needs a threshold > 0, got {threshold}")

@@ -22,21 +22,34 @@ of :func:`popocp.platoon.pinv.invert`, the same method for every inverted matrix
     mutually orthogonal task rows), otherwise level 3 can disturb level 2 (``J_2 N_1 N_2 ≠ 0``), but
     never level 1.
 
+Projectors versus inverses (Chiaverini 1997)
+--------------------------------------------
+Only the *task* inverses ``J_i^#`` (and ``(J_i N_{A,i−1})^#`` of ``'nakamura'``) use the chosen
+method.  Every null-space projector ``N = I − J^+ J`` uses the undamped, rank-truncated
+Moore–Penrose ``J^+`` (:func:`projector`), so that ``J_j N_{A,i} = 0`` for ``j ≤ i`` holds with
+``'dls'`` and ``'filtered'`` too: damping may make a level track its own reference only
+approximately, but a lower level never changes the rate of a higher one.  (A damped
+``I − J^# J`` is not a projector: it would let lower levels leak into higher ones.)
+
 For two levels, ``'singularity_robust'`` and ``'null_space'`` are identical; all three coincide
 when the tasks are compatible (``J_2 J_1^# = 0``) and the inverses are exact.
 
 Activation (our choice, not from the papers)
 --------------------------------------------
 A level may carry per-row activations ``h ∈ [0, 1]`` (e.g. avoidance task weights).  Rows with
-``h = 0`` are dropped.  The other rows enter every formula through the scaled Jacobian
-``J̃ = H J`` and reference ``ṽ = H v`` (``H = diag(h)``), with the activation-weighted inverse
-``W = J̃^# H`` in place of ``J^#`` and ``I − W J̃`` in place of the projector.  With ``H = I`` every
+``h < ACTIVATION_CUTOFF = 1e-6`` are dropped (their contribution is at most of that order; keeping
+them would only fill the σ_min log with values like ``1e-140``).  The other rows enter every
+formula through the scaled Jacobian ``J̃ = H J`` and reference ``ṽ = H v`` (``H = diag(h)``),
+with the activation-weighted inverse ``W = J̃^# H`` in place of ``J^#`` and ``I − J̃^+ H J̃`` in
+place of the projector.  With ``H = I`` every
 formula above is recovered exactly.  For ``'singularity_robust'`` and ``'null_space'`` with a
-full-row-rank level and exact inverse, ``W J̃ = H``, so each row achieves the blend
+full-row-rank level and exact inverse, ``J̃ W = H``, so each row achieves the blend
 ``h v_i + (1 − h)·(its rate from the lower levels)`` (``'nakamura'`` has no such simple reading for
 fractional ``h``).  With ``'dls'`` or
-``'filtered'`` (``λ > 0``) the inverse is a continuous function of ``J̃``, hence the commanded
-velocity is continuous in the activations even when rows enter or leave; with ``'pinv'`` it may jump.
+``'filtered'`` (``λ > 0``) the task inverse is a continuous function of ``J̃``; the projector
+``I − J̃^+ H J̃ = I − Jᵀ(JJᵀ)⁻¹ H J`` is continuous in ``h`` (and tends to ``I`` as ``h → 0``) as long
+as the stacked rows ``J`` keep full row rank, so the commanded velocity is continuous in the
+activations up to the ``1e-6`` cut-off; with ``'pinv'`` the task inverse may jump.
 
 References
 ----------
@@ -64,6 +77,9 @@ from popocp.platoon.pinv import check_options, invert
 from popocp.platoon.tasks import TaskValue
 
 FORMS = ("nakamura", "singularity_robust", "null_space")
+
+#: Rows with an activation below this are dropped (see "Activation" in the module docstring).
+ACTIVATION_CUTOFF = 1e-6
 
 
 @dataclass(frozen=True)
@@ -95,9 +111,10 @@ class PriorityStep:
     velocity
         Commanded stacked velocity ``ṗ``, shape ``(2n,)``.
     sigma_min
-        Per level, ``σ_min`` of the matrix inverted for that level (``J̃_i`` for
-        ``'singularity_robust'`` and ``'null_space'``, ``J̃_i N_{A,i−1}`` for ``'nakamura'``);
-        ``nan`` for a level with no active row.  Rows are scaled by their activation, so a partly
+        Per level, the smallest singular value above the rank tolerance
+        (:class:`popocp.platoon.pinv.Inversion`) of the matrix inverted for that level (``J̃_i``
+        for ``'singularity_robust'`` and ``'null_space'``, ``J̃_i N_{A,i−1}`` for ``'nakamura'``);
+        ``nan`` for a level with no active row (all ``h < 1e-6``).  Rows are scaled by their activation, so a partly
         active row lowers ``σ_min`` (which is what lets the damped inverses fade it in continuously).
     damping
         Per level, the damping ``λ`` used for that inversion (``0`` for an inactive level).
@@ -143,13 +160,14 @@ def level_from_task(task_value: TaskValue, desired: np.ndarray | float, gain: fl
     return Level(task_value.jacobian, rate + feedback, task_value.weights)
 
 
-def projector(jacobian: np.ndarray, weights: np.ndarray | None = None, method: str = "pinv",
-              damping: float = 0.1, threshold: float = 0.1) -> np.ndarray:
-    """Null-space projector ``I − J̃^# H J̃`` of the (activation-weighted) rows ``J̃ = H J``.
+def projector(jacobian: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Null-space projector ``I − J̃^+ H J̃`` of the (activation-weighted) rows ``J̃ = H J``.
 
-    With ``weights=None`` (``H = I``) and ``method='pinv'`` this is the orthogonal projector
-    ``N = I − J^# J`` onto the null space of ``J``.  Stacking the Jacobians of several levels gives
-    the augmented projector ``N_A``.
+    ``J̃^+`` is always the (undamped, rank-truncated) Moore–Penrose pseudo-inverse, whatever
+    inversion method the levels use (Chiaverini 1997): a damped ``I − J^# J`` is not a projector
+    (``J (I − J^# J) ≠ 0``) and would let lower levels disturb higher ones.  With
+    ``weights=None`` (``H = I``) this is the orthogonal projector ``N = I − J^+ J`` onto the null
+    space of ``J``.  Stacking the Jacobians of several levels gives the augmented projector ``N_A``.
 
     Parameters
     ----------
@@ -157,8 +175,6 @@ def projector(jacobian: np.ndarray, weights: np.ndarray | None = None, method: s
         ``J``, shape ``(m, n)``.
     weights
         Row activations ``h`` (``(m,)``); default all ones.
-    method, damping, threshold
-        As in :func:`popocp.platoon.pinv.invert`.
 
     Returns
     -------
@@ -167,9 +183,16 @@ def projector(jacobian: np.ndarray, weights: np.ndarray | None = None, method: s
     """
     matrix = np.asarray(jacobian, dtype=float)
     h = np.ones(matrix.shape[0]) if weights is None else np.asarray(weights, dtype=float)
-    scaled = h[:, None] * matrix
-    inverse = invert(scaled, method, damping, threshold).matrix
-    return np.eye(matrix.shape[1]) - (inverse * h) @ scaled
+    return _projector(h[:, None] * matrix, h)
+
+
+def _projector(scaled: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """``I − J̃^+ H J̃`` for already scaled rows ``J̃ = H J`` (Moore–Penrose ``J̃^+``)."""
+    columns = scaled.shape[1]
+    if weights.size == 0:
+        return np.eye(columns)
+    inverse = invert(scaled, "pinv").matrix
+    return np.eye(columns) - (inverse * weights) @ scaled
 
 
 def combine(levels: Sequence[Level], form: str = "singularity_robust", method: str = "filtered",
@@ -219,7 +242,7 @@ def _singularity_robust(active: list[_Active], columns: int, options: tuple) -> 
         inversion = invert(level.jacobian, *options)
         velocity += projection @ ((inversion.matrix * level.weights) @ level.reference)
         logs.append((inversion.sigma_min, inversion.damping))
-        projection = _augmented(active[: i + 1], columns, options)
+        projection = _augmented(active[: i + 1], columns)
     return velocity, logs
 
 
@@ -235,7 +258,7 @@ def _nakamura(active: list[_Active], columns: int, options: tuple) -> tuple[np.n
         residual = level.reference - level.jacobian @ velocity
         velocity = velocity + (inversion.matrix * level.weights) @ residual
         logs.append((inversion.sigma_min, inversion.damping))
-        projection = _augmented(active[: i + 1], columns, options)
+        projection = _augmented(active[: i + 1], columns)
     return velocity, logs
 
 
@@ -247,19 +270,17 @@ def _null_space(active: list[_Active], columns: int, options: tuple) -> tuple[np
             logs.append(_INACTIVE)
             continue
         inversion = invert(level.jacobian, *options)
-        velocity = velocity + (inversion.matrix * level.weights) @ (level.reference - level.jacobian @ velocity)
+        velocity = (inversion.matrix * level.weights) @ level.reference + _projector(level.jacobian, level.weights) @ velocity
         logs.append((inversion.sigma_min, inversion.damping))
     return velocity, logs[::-1]
 
 
-def _augmented(active: Sequence[_Active], columns: int, options: tuple) -> np.ndarray:
-    """``N_A = I − J̃_A^# H_A J̃_A`` of the stacked active rows."""
-    scaled = np.vstack([level.jacobian for level in active])
-    weights = np.concatenate([level.weights for level in active])
-    if weights.size == 0:
+def _augmented(active: Sequence[_Active], columns: int) -> np.ndarray:
+    """``N_A = I − J̃_A^+ H_A J̃_A`` of the stacked active rows (see :func:`projector`)."""
+    if not active:
         return np.eye(columns)
-    inverse = invert(scaled, *options).matrix
-    return np.eye(columns) - (inverse * weights) @ scaled
+    return _projector(np.vstack([level.jacobian for level in active]),
+                      np.concatenate([level.weights for level in active]))
 
 
 def _active_levels(levels: Sequence[Level]) -> tuple[list[_Active], int]:
@@ -282,6 +303,6 @@ def _active_rows(level: Level, index: int, columns: int) -> _Active:
         raise ValueError(f"level {index}: activation must be a number or have shape {reference.shape}") from None
     if np.any(~np.isfinite(weights)) or np.any(weights < 0) or np.any(weights > 1):
         raise ValueError(f"level {index}: activation must lie in [0, 1]")
-    keep = weights > 0
+    keep = weights >= ACTIVATION_CUTOFF
     h = weights[keep]
     return _Active(h[:, None] * jacobian[keep], h * reference[keep], h)

@@ -218,6 +218,7 @@ class Scenario:
     tracking: Tracking
     snapshots: tuple[float, ...]
     frames: int
+    notes: tuple[str, ...] = ()
     source: str = "<scenario>"
     data: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
@@ -288,13 +289,16 @@ def build_scenario(data: Any, source: str = "<scenario>", lines: Mapping[tuple, 
         raise fail(("dt",), f"duration {duration:g} must be a positive whole number of steps dt = {dt:g}")
     vehicles = _vehicles(data["vehicles"], fail)
     obstacles = tuple(Obstacle(np.array(o["center"], float), float(o["radius"])) for o in data.get("obstacles", []))
-    combination = _combination(DEFAULTS["combination"], data.get("combination", {}), ("combination",), fail)
-    compare = tuple(_combination(combination.__dict__, item, ("compare", i), fail)
+    own = data.get("combination", {})
+    combination = _combination(DEFAULTS["combination"], own, ("combination",), fail)
+    compare = tuple(_combination(combination.__dict__, item, ("compare", i), fail, own)
                     for i, item in enumerate(data.get("compare", [])))
-    snapshots = tuple(float(s) for s in data.get("snapshots", np.linspace(0.0, duration, 5)))
-    for i, s in enumerate(snapshots):
-        if s > duration:
-            raise fail(("snapshots", i), f"snapshot time {s:g} is after the end ({duration:g})")
+    requested = tuple(float(s) for s in data.get("snapshots", np.linspace(0.0, duration, 5)))
+    snapshots = tuple(s for s in requested if s <= duration)
+    notes = ()
+    if len(snapshots) < len(requested):
+        late = ", ".join(f"{s:g}" for s in requested if s > duration)
+        notes = (f"snapshots after the end ({duration:g}) were dropped: {late}",)
     return Scenario(
         name=data["name"],
         description=data.get("description", "").strip(),
@@ -307,6 +311,7 @@ def build_scenario(data: Any, source: str = "<scenario>", lines: Mapping[tuple, 
         compare=compare,
         tracking=_tracking(data.get("tracking", {}), vehicles.kind, fail),
         snapshots=snapshots,
+        notes=notes,
         frames=int(data.get("frames", DEFAULTS["frames"])),
         source=source,
         data=data,
@@ -334,13 +339,18 @@ def _vehicles(item: dict, fail) -> Vehicles:
                     max_speed=float(item["max_speed"]), max_turn_rate=float(item.get("max_turn_rate", math.inf)))
 
 
-def _combination(defaults: Mapping[str, Any], item: Mapping[str, Any], path: tuple, fail) -> Combination:
+def _combination(defaults: Mapping[str, Any], item: Mapping[str, Any], path: tuple, fail,
+                 inherited: Mapping[str, Any] | None = None) -> Combination:
+    """Merge ``item`` over ``defaults`` and check it; an inherited bad value is blamed on ``combination.<key>``."""
     merged = {**defaults, **item}
     if merged["form"] not in FORMS:
         raise fail((*path, "form"), f"unknown form {merged['form']!r} (allowed: {', '.join(FORMS)})")
     if merged["method"] not in METHODS:
         raise fail((*path, "method"), f"unknown method {merged['method']!r} (allowed: {', '.join(METHODS)})")
     if merged["method"] == "filtered" and not merged["threshold"] > 0:
+        if "threshold" not in item and inherited is not None and "threshold" in inherited:
+            raise fail(("combination", "threshold"), f"the filtered method of {path[0]}[{path[1]}] needs a "
+                                                     "threshold > 0 (inherited from here)")
         raise fail((*path, "threshold"), "the filtered method needs a threshold > 0")
     return Combination(merged["form"], merged["method"], float(merged["damping"]), float(merged["threshold"]))
 
@@ -385,10 +395,12 @@ def _levels(items: list, n: int, obstacles: tuple[Obstacle, ...], fail) -> tuple
                 raise fail((*path, "kind"), "an obstacle_avoidance task needs obstacles")
             for k, obstacle in enumerate(obstacles):
                 task = task_functions.ObstacleAvoidance(obstacle.center, obstacle.radius, float(item["threshold"]),
-                                                        vehicles=n, name=f"obstacle[{k}]")
+                                                        width=float(item.get("width", 0.5)), vehicles=n,
+                                                        name=f"obstacle[{k}]")
                 levels.append(StackEntry(task.name, task=task, desired=constant(task.desired(n)), **common))
         elif kind == "vehicle_avoidance":
-            task = task_functions.VehicleAvoidance(float(item["threshold"]), vehicles=n)
+            task = task_functions.VehicleAvoidance(float(item["threshold"]), width=float(item.get("width", 0.5)),
+                                                   vehicles=n)
             levels.append(StackEntry(task.name, task=task, desired=constant(task.desired(n)), **common))
         elif kind == "barycenter":
             levels.append(StackEntry("barycenter", task=task_functions.Barycenter(),
