@@ -293,11 +293,15 @@ def test_projectors_are_undamped_whatever_the_method(method):
         for lower in ([second], [second, third]):
             velocity = combine([first, *lower], form, method, damping=0.1, threshold=0.1).velocity
             np.testing.assert_allclose(first.jacobian @ velocity, first.jacobian @ one, atol=1e-12)
-    # the activation-weighted projector shares the code of the public one
+    # the activation-weighted projector shares the code of the public one: a fully active row is
+    # annihilated, a partly active one scaled by 1 − h (after the rows before it), never amplified
     h = np.array([1.0, 0.3])
     weighted = projector(first.jacobian, h)
-    scaled = h[:, None] * first.jacobian
-    np.testing.assert_allclose(weighted, np.eye(12) - np.linalg.pinv(scaled) @ (h[:, None] * scaled), atol=1e-9)
+    row0, row1 = first.jacobian
+    assert np.max(np.abs(row0 @ weighted)) < 1e-12
+    residual = row1 @ projector(row0[None])
+    np.testing.assert_allclose(row1 @ weighted, 0.7 * residual, atol=1e-12)
+    assert np.linalg.norm(weighted, 2) <= 1 + 1e-12
 
 
 def test_nakamura_second_level_tracked_when_feasible():
@@ -383,7 +387,8 @@ def test_inactive_level_is_ignored_and_full_activation_is_the_plain_formula(form
 @pytest.mark.parametrize("form", ["singularity_robust", "null_space"])
 def test_partial_activation_blends_each_row(form):
     rng = np.random.default_rng(15)
-    first = Level(rng.normal(size=(2, 12)), rng.normal(size=2))
+    rows = np.linalg.qr(rng.normal(size=(12, 2)))[0].T * [[1.0], [2.5]]  # exact for orthogonal rows
+    first = Level(rows, rng.normal(size=2))
     second = Level(rng.normal(size=(3, 12)), rng.normal(size=3))
     h = np.array([0.3, 0.9])
     rest = combine([second], form, "pinv").velocity
@@ -430,3 +435,26 @@ def test_level_from_task_builds_closed_loop_reference():
 def test_combine_rejects_bad_input(levels, kwargs, message):
     with pytest.raises(ValueError, match=message):
         combine(levels, **kwargs)
+
+
+@pytest.mark.parametrize("form", priority.FORMS)
+def test_velocity_is_continuous_when_a_row_fades_in_next_to_a_dependent_partly_active_row(form):
+    """The platoon_path spike: a row fading in (h: 0 → 1, dropped below the cut-off) that is nearly
+    dependent on a partly active higher-level row must not make the command jump."""
+    rng = np.random.default_rng(21)
+    obstacle = rng.normal(size=(2, 12))
+    neighbour = obstacle[:1] + 1e-4 * rng.normal(size=(1, 12))  # nearly dependent on obstacle row 0
+    lower = Level(rng.normal(size=(3, 12)), rng.normal(size=3))
+    references = rng.normal(size=3)
+
+    def velocity(h: float) -> np.ndarray:
+        levels = [Level(obstacle, references[:2], np.array([0.5, 0.4])), Level(neighbour, references[2:], h), lower]
+        return combine(levels, form, "filtered").velocity
+
+    steps = np.concatenate([[0.0, 0.999e-6, 1.001e-6], np.linspace(1e-5, 1.0, 200)])
+    commands = np.array([velocity(h) for h in steps])
+    scale = np.max(np.linalg.norm(commands, axis=1))
+    assert scale < 10.0
+    jumps = np.linalg.norm(np.diff(commands, axis=0), axis=1)
+    assert jumps[1] < 1e-5  # across the activation cut-off
+    assert np.max(jumps) < 0.05 * scale

@@ -40,16 +40,23 @@ A level may carry per-row activations ``h ∈ [0, 1]`` (e.g. avoidance task weig
 ``h < ACTIVATION_CUTOFF = 1e-6`` are dropped (their contribution is at most of that order; keeping
 them would only fill the σ_min log with values like ``1e-140``).  The other rows enter every
 formula through the scaled Jacobian ``J̃ = H J`` and reference ``ṽ = H v`` (``H = diag(h)``),
-with the activation-weighted inverse ``W = J̃^# H`` in place of ``J^#`` and ``I − J̃^+ H J̃`` in
-place of the projector.  With ``H = I`` every
-formula above is recovered exactly.  For ``'singularity_robust'`` and ``'null_space'`` with a
-full-row-rank level and exact inverse, ``J̃ W = H``, so each row achieves the blend
-``h v_i + (1 − h)·(its rate from the lower levels)`` (``'nakamura'`` has no such simple reading for
-fractional ``h``).  With ``'dls'`` or
-``'filtered'`` (``λ > 0``) the task inverse is a continuous function of ``J̃``; the projector
-``I − J̃^+ H J̃ = I − Jᵀ(JJᵀ)⁻¹ H J`` is continuous in ``h`` (and tends to ``I`` as ``h → 0``) as long
-as the stacked rows ``J`` keep full row rank, so the commanded velocity is continuous in the
-activations up to the ``1e-6`` cut-off; with ``'pinv'`` the task inverse may jump.
+with the activation-weighted inverse ``W = J̃^# H`` in place of ``J^#``.  Projectors are built row
+by row (higher levels first, rows in order): ``N_k = N_{k−1}(I − c_k u_k u_kᵀ)``, ``u_k`` the unit
+residual ``(j_k N_{k−1})ᵀ`` of the *unweighted* row, ``c_k = h_k·g(‖j_k N_{k−1}‖/s)`` with ``s``
+the largest unweighted row norm of the stack and ``g`` a smooth step from 0 to 1 over
+``PROJECTOR_RCOND`` (the rank tolerance).  With ``H = I`` this is Gram–Schmidt, the exact
+projector ``I − J^+ J``; a fully active row is annihilated whatever the other activations
+(``j_k N = 0``), a partly active one gets ``j_k N_k = (1 − h_k)·j_k N_{k−1}``.  Every factor is a
+contraction, so ``‖N‖ ≤ 1`` and ``N`` is continuous in ``h`` and in ``J`` (a row's factor tends to
+``I`` as ``h_k → 0``, so dropping it at the cut-off changes nothing noticeable).  For
+``'singularity_robust'`` and ``'null_space'`` with a full-row-rank level, exact inverse and
+mutually orthogonal rows, ``J̃ W = H``, so each row achieves the blend
+``h v_i + (1 − h)·(its rate from the lower levels)``; for non-orthogonal fractional rows this holds
+only approximately (``'nakamura'`` has no such simple reading for fractional ``h``).  With
+``'dls'`` or ``'filtered'`` (``λ > 0``) the task inverse is continuous in ``J̃`` too, so the
+commanded velocity is continuous in the activations; with ``'pinv'`` the task inverse may jump.
+(The former ``I − J̃^+ H J̃`` is an oblique matrix whose norm grows like the inverse distance from
+dependence of rows with different activations and which jumps when such a row is dropped.)
 
 References
 ----------
@@ -74,12 +81,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from popocp.platoon.pinv import check_options, invert
-from popocp.platoon.tasks import TaskValue
+from popocp.platoon.tasks import TaskValue, smooth_step
 
 FORMS = ("nakamura", "singularity_robust", "null_space")
 
 #: Rows with an activation below this are dropped (see "Activation" in the module docstring).
 ACTIVATION_CUTOFF = 1e-6
+
+#: Rank tolerance of the projectors: a row whose residual ``‖j_k N_{k−1}‖`` is below
+#: ``PROJECTOR_RCOND[0]`` times the largest row norm of the stack is dependent on the rows before it
+#: and projects nothing; above ``PROJECTOR_RCOND[1]`` it projects fully (C^∞ blend in between).
+PROJECTOR_RCOND = (1e-9, 1e-6)
 
 
 @dataclass(frozen=True)
@@ -161,7 +173,7 @@ def level_from_task(task_value: TaskValue, desired: np.ndarray | float, gain: fl
 
 
 def projector(jacobian: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
-    """Null-space projector ``I − J̃^+ H J̃`` of the (activation-weighted) rows ``J̃ = H J``.
+    """Activation-weighted null-space projector of the rows ``J̃ = H J`` (see :func:`_projector`).
 
     ``J̃^+`` is always the (undamped, rank-truncated) Moore–Penrose pseudo-inverse, whatever
     inversion method the levels use (Chiaverini 1997): a damped ``I − J^# J`` is not a projector
@@ -187,12 +199,34 @@ def projector(jacobian: np.ndarray, weights: np.ndarray | None = None) -> np.nda
 
 
 def _projector(scaled: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """``I − J̃^+ H J̃`` for already scaled rows ``J̃ = H J`` (Moore–Penrose ``J̃^+``)."""
+    """Sequential activation-aware projector of already scaled rows ``J̃ = H J``.
+
+    Row by row (in the given order), with ``N_0 = I``, ``r_k = j_k N_{k−1}`` (``j_k`` the unweighted
+    row) and ``u_k = r_kᵀ/‖r_k‖``: ``N_k = N_{k−1}(I − c_k u_k u_kᵀ)``, ``c_k = h_k·g(‖r_k‖/s)``, so
+    ``j_k N_k = (1 − c_k) r_k``.  ``s`` is the largest unweighted row norm of the stack and ``g`` a
+    C^∞ step from ``0`` at ``‖r_k‖/s ≤ PROJECTOR_RCOND[0]`` to ``1`` at ``≥ PROJECTOR_RCOND[1]`` (the
+    rank tolerance, see the module docstring).  With ``H = I`` and independent rows this is
+    Gram–Schmidt: the orthogonal projector ``I − J^+ J``.
+    """
     columns = scaled.shape[1]
+    result = np.eye(columns)
     if weights.size == 0:
-        return np.eye(columns)
-    inverse = invert(scaled, "pinv").matrix
-    return np.eye(columns) - (inverse * weights) @ scaled
+        return result
+    rows = scaled / weights[:, None]
+    scale = float(np.max(np.linalg.norm(rows, axis=1)))
+    if scale == 0.0:
+        return result
+    low, high = PROJECTOR_RCOND
+    for row, h in zip(rows, weights):
+        residual = row @ result
+        norm = float(np.linalg.norm(residual))
+        ratio = norm / scale
+        if ratio <= low:
+            continue
+        gate = 1.0 if ratio >= high else float(1.0 - smooth_step((ratio - low) / (high - low)))
+        direction = residual / norm
+        result = result - (h * gate) * np.outer(result @ direction, direction)
+    return result
 
 
 def combine(levels: Sequence[Level], form: str = "singularity_robust", method: str = "filtered",
@@ -276,7 +310,7 @@ def _null_space(active: list[_Active], columns: int, options: tuple) -> tuple[np
 
 
 def _augmented(active: Sequence[_Active], columns: int) -> np.ndarray:
-    """``N_A = I − J̃_A^+ H_A J̃_A`` of the stacked active rows (see :func:`projector`)."""
+    """``N_A`` of the stacked active rows (see :func:`projector`)."""
     if not active:
         return np.eye(columns)
     return _projector(np.vstack([level.jacobian for level in active]),
