@@ -259,7 +259,8 @@ def plane_summary(rows: list[dict]) -> list[str]:
     missed = [r for r in plane if r["case"] == "plane, direct" and r not in finished]
     if finished:
         best = max(finished, key=lambda r: r["cells"])
-        out.append(f"- largest grid the direct method (reduced transcription, exact Hessian, NCG presolve) solves "
+        out.append(f"- largest grid the direct method (the spec's reduced transcription, exact Hessian, warm-started "
+                   f"from the NCG presolve) solves "
                    f"within 10 minutes and 8 GB: **{best['grid']}** ({best['solve_s']:.0f} s, "
                    f"{best['peak_memory_mb']:.0f} MB)"
                    + (f"; {missed[0]['grid']} did not ({missed[0].get('error', 'over the memory limit')})." if missed
@@ -378,7 +379,7 @@ def main() -> None:
                        ("options", lambda: option_cases(50 if args.quick else 100, 20 if args.quick else 30)),
                        ("peer", lambda: peer_cases([20] if args.quick else [30, 50, 100], 20 if args.quick else 50)),
                        ("plane", lambda: plane_cases([8, 16] if args.quick else [16, 24, 32, 48, 64],
-                                                     [8] if args.quick else [8, 16, 24, 32, 48, 64]))):
+                                                     [8] if args.quick else [8, 16, 24, 32, 48, 64, 96]))):
         if name in cases:
             print(f"benchmarks: {name} …", flush=True)
             rows += make()
