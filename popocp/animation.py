@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -110,14 +111,19 @@ def animate(result: Result, interval_ms: int = 80, states: Sequence[str | int] |
     """
     from matplotlib.animation import FuncAnimation
 
-    indices = shown_states(result, states)
-    movie = _plane_movie if result.problem.dimension == 2 else _line_movie
-    figure, update = movie(result, indices)
+    figure, update = _movie(result, states)
 
     def init():
         return update(0)
 
     return FuncAnimation(figure, update, frames=len(result.t), init_func=init, interval=interval_ms, blit=False)
+
+
+def _movie(result: Result, states: Sequence[str | int] | None) -> tuple[Figure, Update]:
+    """The figure and its per-frame update for the chosen states (the line or the plane layout)."""
+    indices = shown_states(result, states)
+    movie = _plane_movie if result.problem.dimension == 2 else _line_movie
+    return movie(result, indices)
 
 
 def _line_movie(result: Result, indices: list[int]) -> tuple[Figure, Update]:
@@ -187,3 +193,33 @@ def _plane_movie(result: Result, indices: list[int]) -> tuple[Figure, Update]:
         return (*images, title)
 
     return figure, update
+
+
+def save_gif(result: Result, path: Path, interval_ms: int = 80) -> Path:
+    """Write the frames of :func:`animate` (every state with mass) as a GIF, atomically.
+
+    Each frame is drawn once, with the first frame's layout, and Pillow (matplotlib's
+    own image dependency) assembles the GIF in memory before it is written.
+    """
+    import io
+
+    import matplotlib.pyplot as plt
+    from PIL import Image
+
+    from popocp.io import write_atomic
+
+    figure, update = _movie(result, None)
+    try:
+        figure.canvas.draw()
+        figure.set_layout_engine("none")  # the frames differ only in their data
+        frames = []
+        for index in range(len(result.t)):
+            update(index)
+            figure.canvas.draw()
+            frames.append(Image.fromarray(np.asarray(figure.canvas.buffer_rgba())).convert("RGB"))
+    finally:
+        plt.close(figure)
+    buffer = io.BytesIO()
+    frames[0].save(buffer, format="GIF", save_all=True, append_images=frames[1:], duration=interval_ms, loop=0)
+    write_atomic(Path(path), buffer.getvalue())
+    return Path(path)

@@ -37,6 +37,7 @@ def _parser() -> argparse.ArgumentParser:
     solve.add_argument("--guess", type=Path, metavar="CONTROLS.csv", help="initial guess (replaces the spec's)")
     solve.add_argument("--quiet", action="store_true", help="do not show Ipopt's iterations")
     solve.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    solve.add_argument("--animation", action="store_true", help="also write animation.gif (one frame per interval)")
 
     comp = commands.add_parser("compare", help="direct and indirect method side by side on the same grid")
     common(comp)
@@ -119,6 +120,10 @@ def _solve(args) -> int:
     result = solve(problem, args.method, guess=guess, verbose=not args.quiet,
                    announce=lambda message: print(f"popocp: {message}", flush=True))
     directory = result.save(args.output or Path("runs") / problem.name, figures=not args.no_figures)
+    if args.animation:
+        from popocp.animation import save_gif
+
+        save_gif(result, directory / "animation.gif")
     print(_summary_text(result, directory))
     return 0 if result.success else 1
 

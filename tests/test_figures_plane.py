@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -194,3 +195,18 @@ def test_animation_selects_states_and_saves_as_gif(corner, tmp_path):
     with Image.open(tmp_path / "b.gif") as gif:
         assert gif.n_frames == len(corner.t)
     del anim
+
+
+def test_cli_writes_the_animation_as_a_gif_with_one_frame_per_interval_boundary(tmp_path):
+    from PIL import Image
+
+    from popocp.cli import main
+
+    spec = Path(__file__).resolve().parents[1] / "problems" / "plane_gather.yaml"
+    out = tmp_path / "run"
+    code = main(["solve", str(spec), "--set", "discretization.cells=8", "--set", "intervals=10", "--method",
+                 "indirect", "--quiet", "--no-figures", "--animation", "-o", str(out)])
+    assert code == 0
+    with Image.open(out / "animation.gif") as gif:
+        assert gif.n_frames == 11
+    assert not list(out.glob(".*"))  # no temporary file left behind
