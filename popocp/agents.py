@@ -176,7 +176,7 @@ class AgentSimulation:
     @property
     def _fine_grid(self) -> str:
         """The fine grid's cells per axis, e.g. ``800`` or ``128×128``."""
-        return "×".join(map(str, self.problem.refined_shape(self.problem.fine_factor)))
+        return self.problem.grid_label(self.problem.refined_shape(self.problem.fine_factor))
 
     def plot(self) -> Figure:
         """Histograms against the PDE density at the snapshot times (like the paper's Figs. 4-5).

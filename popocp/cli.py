@@ -132,7 +132,7 @@ def _summary_text(result, directory: Path) -> str:
     lines = [
         "",
         (f"problem      {result.problem.name}  ({result.method}/{result.transcription}, "
-         f"{'×'.join(map(str, result.problem.grid_shape))} cells, {result.problem.scheme}, {result.problem.intervals} intervals)"),
+         f"{result.problem.grid_label(result.problem.grid_shape)} cells, {result.problem.scheme}, {result.problem.intervals} intervals)"),
         f"status       {result.status}  ({'success' if result.success else 'NOT CONVERGED'})",
         f"J            {result.J:.6f}",
         f"J_eps        {result.J_eps:.6f}",

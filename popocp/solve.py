@@ -137,7 +137,7 @@ def solve(
     def run(label: str, start: np.ndarray) -> None:
         nonlocal best
         if announce:
-            announce(f"start '{label}' ({method}/{name}, {'×'.join(map(str, problem.grid_shape))} cells, "
+            announce(f"start '{label}' ({method}/{name}, {problem.grid_label(problem.grid_shape)} cells, "
                      f"{problem.scheme})")
         solution = run_solver(reduced, start)
         evaluation = evaluate(reduced, solution.controls)

@@ -122,6 +122,11 @@ class Problem:
         """Number of cells of the grid (all axes)."""
         return math.prod(self.grid_shape)
 
+    @staticmethod
+    def grid_label(shape: tuple[int, ...]) -> str:
+        """Cells per axis as text: ``"128"`` or ``"64×64"``."""
+        return "×".join(map(str, shape))
+
     @property
     def interval(self) -> float:
         """Length ΔT of one control interval."""
@@ -377,7 +382,7 @@ def _unique_names(items, section: str, fail) -> dict[str, int]:
 
 
 def _warn_about_mass(problem: Problem) -> None:
-    grid = problem.grid(4096 if problem.dimension == 1 else 256)
+    grid = problem.grid(4096 if problem.dimension == 1 else 64)  # 64² cells × 8² Gauss points: mass to ~1e-8
     mass = sum(float(np.sum(grid.cell_averages(f)) * grid.cell_volume) for f in problem.model.initial_densities)
     if abs(mass - 1.0) > 1e-3:
         warnings.warn(f"{problem.source}: initial densities integrate to {mass:.6g}, not 1", SpecWarning, stacklevel=3)

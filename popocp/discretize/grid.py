@@ -63,10 +63,6 @@ class Grid:
         """The one-dimensional grid of every axis."""
         return (self,)
 
-    def refined(self, factor: int) -> Grid:
-        """The same interval with ``factor`` times as many cells."""
-        return Grid(self.lower, self.upper, self.cells * factor)
-
     @property
     def dx(self) -> float:
         """Cell width."""
@@ -170,10 +166,6 @@ class PlaneGrid:
     def axes(self) -> tuple[Grid, Grid]:
         """The one-dimensional grid of every axis."""
         return (self.x, self.y)
-
-    def refined(self, factor: int) -> PlaneGrid:
-        """The same rectangle with ``factor`` times as many cells along each axis."""
-        return PlaneGrid(self.x.refined(factor), self.y.refined(factor))
 
     @cached_property
     def centers(self) -> tuple[np.ndarray, np.ndarray]:

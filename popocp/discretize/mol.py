@@ -126,11 +126,6 @@ class Discretization:
         return np.array([[float(max(np.max(np.abs(left)), np.max(np.abs(right)))) for left, right in
                           self.face_velocities(v)] for v in self.model.velocities])
 
-    @property
-    def max_speed(self) -> float:
-        """Largest |velocity component| on any face."""
-        return float(np.max(self.max_speeds))
-
     def rk4_steps(self, interval: float, courant: float = DEFAULT_COURANT) -> int:
         """Number of RK4 steps per control interval for a given Courant-like number.
 
