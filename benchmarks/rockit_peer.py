@@ -18,7 +18,7 @@ def solve_with_rockit(problem, ipopt: dict | None = None) -> dict:
     """Build and solve the OCP; returns timings, iterations and J^ε."""
     from rockit import MultipleShooting, Ocp
 
-    from popocp.solve import reduced_problem
+    from popocp.optimize.solve import reduced_problem
 
     clock = time.perf_counter()
     reduced = reduced_problem(problem)

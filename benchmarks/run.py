@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from popocp.convergence import observed_order, richardson
+from popocp.analysis.convergence import observed_order, richardson
 from popocp.io import write_atomic, write_json
 
 HERE = Path(__file__).resolve().parent

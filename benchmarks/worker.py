@@ -14,7 +14,7 @@ def main() -> None:
     job = json.loads(sys.argv[1])
     clock = time.perf_counter()
     import popocp
-    from popocp.solve import reduced_problem
+    from popocp.optimize.solve import reduced_problem
 
     out: dict = {"import_s": time.perf_counter() - clock}
     clock = time.perf_counter()
@@ -58,9 +58,9 @@ def main() -> None:
 
 def profile(problem) -> dict:
     """Where the time of one direct solve goes: NCG presolve, Ipopt's callbacks, and Ipopt itself (KKT)."""
-    from popocp.direct import ReducedSpace
-    from popocp.indirect import NCGOptions, projected_ncg
-    from popocp.solve import reduced_problem
+    from popocp.optimize.direct import ReducedSpace
+    from popocp.optimize.indirect import NCGOptions, projected_ncg
+    from popocp.optimize.solve import reduced_problem
 
     reduced = reduced_problem(problem)
     clock = time.perf_counter()

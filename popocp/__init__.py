@@ -11,17 +11,63 @@ functional of eq. (3), regularised as eq. (15), is maximised.
 >>> result = popocp.solve(problem)                                  # doctest: +SKIP
 >>> result.J_fine, result.switching_times                           # doctest: +SKIP
 >>> popocp.check(result).ok                                          # doctest: +SKIP
+
+The names are imported on first use (PEP 562), so that ``import popocp``
+and ``popocp --help`` do not load casadi, scipy or matplotlib.
 """
 
-__version__ = "0.1.0"
+from __future__ import annotations
 
-from popocp.agents import AgentSimulation, simulate
-from popocp.compare import Comparison, compare
-from popocp.errors import SpecError
-from popocp.pmp import CheckOptions, CheckReport, check
-from popocp.result import Result
-from popocp.solve import solve
-from popocp.spec import Problem, SpecWarning, build_problem, load
+import importlib
+from typing import TYPE_CHECKING, Any
 
-__all__ = ["AgentSimulation", "CheckOptions", "CheckReport", "Comparison", "Problem", "Result", "SpecError", "SpecWarning",
-           "__version__", "build_problem", "check", "compare", "load", "simulate", "solve"]
+from popocp._version import __version__
+
+#: Public name → the module that defines it. The one list of the public API.
+_PUBLIC = {
+    "load": "popocp.spec.problem",
+    "build_problem": "popocp.spec.problem",
+    "Problem": "popocp.spec.problem",
+    "SpecWarning": "popocp.spec.problem",
+    "SpecError": "popocp.errors",
+    "solve": "popocp.optimize.solve",
+    "Result": "popocp.optimize.result",
+    "Solution": "popocp.optimize.solution",
+    "check": "popocp.analysis.pmp",
+    "CheckOptions": "popocp.analysis.pmp",
+    "CheckReport": "popocp.analysis.pmp",
+    "simulate": "popocp.analysis.agents",
+    "AgentSimulation": "popocp.analysis.agents",
+    "compare": "popocp.analysis.compare",
+    "Comparison": "popocp.analysis.compare",
+    "convergence": "popocp.analysis.convergence",
+    "ConvergenceStudy": "popocp.analysis.convergence",
+    "read_controls": "popocp.io",
+}
+
+__all__ = ["__version__", *_PUBLIC]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _PUBLIC:
+        value = getattr(importlib.import_module(_PUBLIC[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'popocp' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)
+
+
+if TYPE_CHECKING:
+    from popocp.analysis.agents import AgentSimulation, simulate
+    from popocp.analysis.compare import Comparison, compare
+    from popocp.analysis.convergence import ConvergenceStudy, convergence
+    from popocp.analysis.pmp import CheckOptions, CheckReport, check
+    from popocp.errors import SpecError
+    from popocp.io import read_controls
+    from popocp.optimize.result import Result
+    from popocp.optimize.solution import Solution
+    from popocp.optimize.solve import solve
+    from popocp.spec.problem import Problem, SpecWarning, build_problem, load

@@ -15,7 +15,7 @@ import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
-from popocp import __version__
+from popocp._version import __version__
 from popocp.errors import SpecError
 
 
@@ -100,28 +100,27 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None)
 
 
 def _load(args):
-    from popocp.spec import load
+    from popocp.spec.problem import load
 
     return load(args.spec, args.settings)
 
 
 def _solve(args) -> int:
-    from popocp.io import read_controls_csv
-    from popocp.plots import preload as preload_pyplot
-    from popocp.solve import solve
+    from popocp.io import read_controls
+    from popocp.plotting.figures import preload as preload_pyplot
+    from popocp.optimize.solve import solve
 
     problem = _load(args)
     if not args.no_figures:
         preload_pyplot()
     guess = None
     if args.guess is not None:
-        guess = read_controls_csv(args.guess, problem.control_names, problem.horizon, problem.intervals,
-                                  (problem.model.control_lower, problem.model.control_upper))
+        guess = read_controls(args.guess, problem)
     result = solve(problem, args.method, guess=guess, verbose=not args.quiet,
                    announce=lambda message: print(f"popocp: {message}", flush=True))
     directory = result.save(args.output or Path("runs") / problem.name, figures=not args.no_figures)
     if args.animation:
-        from popocp.animation import save_gif
+        from popocp.plotting.animation import save_gif
 
         save_gif(result, directory / "animation.gif")
     print(_summary_text(result, directory))
@@ -148,9 +147,9 @@ def _summary_text(result, directory: Path) -> str:
 
 
 def _compare(args) -> int:
-    from popocp.compare import compare
+    from popocp.analysis.compare import compare
     from popocp.io import write_json
-    from popocp.plots import save_figure
+    from popocp.plotting.figures import save_figure
 
     problem = _load(args)
     comparison = compare(problem, announce=lambda message: print(f"popocp: {message}", flush=True))
@@ -166,9 +165,9 @@ def _compare(args) -> int:
 
 def _controlled_source(args, command: str):
     """``(problem, controls, multipliers, multipliers_source, output directory)`` of ``check``/``simulate``."""
-    from popocp.io import read_controls_csv
-    from popocp.pmp import load_result_dir
-    from popocp.spec import load
+    from popocp.io import read_controls
+    from popocp.analysis.pmp import load_result_dir
+    from popocp.spec.problem import load
 
     if args.source.is_dir():
         if args.controls is not None:
@@ -185,15 +184,14 @@ def _controlled_source(args, command: str):
     if args.controls is None:
         raise SpecError("give a result directory, or a spec with --controls FILE.csv", source=str(args.source))
     problem = load(args.source, args.settings)
-    controls = read_controls_csv(args.controls, problem.control_names, problem.horizon, problem.intervals,
-                                 (problem.model.control_lower, problem.model.control_upper))
+    controls = read_controls(args.controls, problem)
     return problem, controls, None, "", args.output or Path("runs") / f"{problem.name}-{command}"
 
 
 def _check(args) -> int:
     from popocp.io import write_json
-    from popocp.plots import save_figure
-    from popocp.pmp import CheckOptions, check
+    from popocp.plotting.figures import save_figure
+    from popocp.analysis.pmp import CheckOptions, check
 
     if args.cells is not None and args.cells < 1:
         raise SpecError(f"--cells must be positive (got {args.cells})", source="command line")
@@ -207,9 +205,9 @@ def _check(args) -> int:
 
 
 def _simulate(args) -> int:
-    from popocp.agents import simulate
+    from popocp.analysis.agents import simulate
     from popocp.io import write_json
-    from popocp.plots import save_figure
+    from popocp.plotting.figures import save_figure
 
     if args.robots < 2:
         raise SpecError(f"--robots must be at least 2 (got {args.robots})", source="command line")
@@ -228,7 +226,7 @@ def _simulate(args) -> int:
 
 
 def _convergence(args) -> int:
-    from popocp.convergence import DEFAULT_CELLS, convergence, format_table
+    from popocp.analysis.convergence import DEFAULT_CELLS, convergence
     from popocp.discretize.schemes import SCHEMES
     from popocp.io import write_atomic, write_json
 
@@ -240,12 +238,12 @@ def _convergence(args) -> int:
     unknown = [s for s in schemes if s not in SCHEMES]
     if unknown:
         raise SpecError(f"unknown scheme {unknown[0]!r} (allowed: {', '.join(SCHEMES)})", source="--schemes")
-    rows = convergence(problem, cells, schemes, announce=lambda m: print(f"popocp: {m}", flush=True))
-    table = format_table(rows)
+    study = convergence(problem, cells, schemes, announce=lambda m: print(f"popocp: {m}", flush=True))
+    table = study.table()
     print(table)
     directory = args.output or Path("runs") / f"{problem.name}-convergence"
     write_atomic(directory / "convergence.md", table + "\n")
-    write_json(directory / "convergence.json", {"spec": str(args.spec), "rows": [r.__dict__ for r in rows]})
+    write_json(directory / "convergence.json", {"spec": str(args.spec), **study.summary()})
     print(f"written to {directory}")
     return 0
 

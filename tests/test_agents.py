@@ -9,7 +9,7 @@ import pytest
 import scipy.linalg
 
 import popocp
-from popocp.agents import simulate
+from popocp.analysis.agents import simulate
 from popocp.cli import main
 
 from .conftest import PAPER_SPEC, two_state_problem

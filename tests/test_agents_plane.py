@@ -9,10 +9,10 @@ import pytest
 from scipy import stats
 
 import popocp
-from popocp.agents import simulate
+from popocp.analysis.agents import simulate
 from popocp.cli import main
 from popocp.io import write_controls_csv
-from popocp.solve import reduced_problem
+from popocp.optimize.solve import reduced_problem
 
 from .conftest import ROOT, extruded_problem, two_state_problem
 from .test_plane import plane_problem

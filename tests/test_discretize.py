@@ -8,8 +8,8 @@ import scipy.linalg
 
 from popocp.discretize.grid import Grid
 from popocp.discretize.schemes import SCHEMES
-from popocp.reduced import ReducedProblem
-from popocp.solve import reduced_problem
+from popocp.optimize.reduced import ReducedProblem
+from popocp.optimize.solve import reduced_problem
 
 from .conftest import two_state_problem
 

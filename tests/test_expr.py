@@ -11,7 +11,7 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from popocp.expr import Expression, ExpressionError, parse_expression
+from popocp.spec.expressions import Expression, ExpressionError, parse_expression
 
 X = np.linspace(0.0, 5.0, 1001)
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import popocp
-from popocp import plots
+from popocp.plotting import figures as plots
 
 from .conftest import ROOT
 from .test_plane import plane_problem

@@ -9,9 +9,9 @@ import pytest
 
 import popocp
 from popocp.cli import main
-from popocp.compare import Comparison
-from popocp.indirect import NCGOptions, projected_ncg
-from popocp.solve import reduced_problem, shifted
+from popocp.analysis.compare import Comparison
+from popocp.optimize.indirect import NCGOptions, projected_ncg
+from popocp.optimize.solve import reduced_problem, shifted
 
 from .conftest import PAPER_SPEC, two_state_problem
 

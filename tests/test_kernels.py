@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from popocp.kernels import CSR
-from popocp.operators import GeneratorFamily
+from popocp.discretize.kernels import CSR
+from popocp.discretize.operators import GeneratorFamily
 
 from .conftest import two_state_problem
 

@@ -71,9 +71,9 @@ def test_notebook_uses_only_the_public_api(path):
 def test_the_public_api_pattern_catches_private_names():
     assert PRIVATE_ATTRIBUTE.search("popocp.solve._solver(problem)")
     assert PRIVATE_ATTRIBUTE.search("import popocp._private")
-    assert "_advance" in imported_names(PRIVATE_IMPORT.search("from popocp.agents import simulate, _advance"))
-    assert "_advance" in imported_names(PRIVATE_IMPORT.search("from popocp.agents import (\n    simulate,\n    _advance,\n)"))
-    assert imported_names(PRIVATE_IMPORT.search("from popocp.solve import evaluate as ev  # x")) == ["evaluate"]
+    assert "_advance" in imported_names(PRIVATE_IMPORT.search("from popocp.analysis.agents import simulate, _advance"))
+    assert "_advance" in imported_names(PRIVATE_IMPORT.search("from popocp.analysis.agents import (\n    simulate,\n    _advance,\n)"))
+    assert imported_names(PRIVATE_IMPORT.search("from popocp.optimize.solve import evaluate as ev  # x")) == ["evaluate"]
     assert not PRIVATE_ATTRIBUTE.search("popocp.solve(problem)")
 
 

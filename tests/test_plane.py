@@ -9,7 +9,7 @@ from scipy.special import erf
 
 import popocp
 from popocp.errors import SpecError
-from popocp.solve import reduced_problem
+from popocp.optimize.solve import reduced_problem
 
 from .conftest import extruded_problem, two_state_problem
 

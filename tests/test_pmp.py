@@ -11,7 +11,7 @@ import pytest
 import popocp
 from popocp.cli import main
 from popocp.io import write_controls_csv
-from popocp.pmp import CheckOptions, check
+from popocp.analysis.pmp import CheckOptions, check
 
 from .conftest import PAPER_SPEC, two_state_problem
 

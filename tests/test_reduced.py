@@ -5,7 +5,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from popocp.solve import reduced_problem
+from popocp.optimize.solve import reduced_problem
 
 from .conftest import two_state_problem
 

@@ -9,8 +9,8 @@ import pytest
 
 import popocp
 from popocp.cli import main
-from popocp.solve import evaluate, reduced_problem
-from popocp.switching import switching_times
+from popocp.optimize.solve import evaluate, reduced_problem
+from popocp.optimize.switching import switching_times
 
 from .conftest import DENSITY_SPECS, PAPER_SPEC, two_state_problem
 
@@ -113,7 +113,7 @@ def test_paper_problem_default_settings_has_the_reported_structure():
 
 
 def test_ipopt_options_read_numbers_written_without_a_dot():
-    from popocp.direct.base import ipopt_options
+    from popocp.optimize.direct.base import ipopt_options
 
     options = ipopt_options({"mu_init": "1e-9", "max_iter": "50", "mu_strategy": "adaptive"}, verbose=False)
     assert options["ipopt.mu_init"] == 1e-9 and isinstance(options["ipopt.mu_init"], float)

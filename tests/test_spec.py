@@ -15,7 +15,8 @@ from hypothesis import strategies as st
 
 import popocp
 from popocp import Problem, SpecError, SpecWarning, build_problem
-from popocp.io import read_controls_csv, read_yaml, write_controls_csv
+from popocp.io import read_controls_csv, write_controls_csv
+from popocp.spec.loading import read_yaml
 
 from .conftest import DENSITY_SPECS
 

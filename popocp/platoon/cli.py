@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
 
     scenario = load(args.scenario, args.settings)
     if not args.no_figures:
-        from popocp.plots import preload
+        from popocp.plotting.figures import preload
 
         preload()
     combinations = (scenario.combination,) if args.no_compare else scenario.combinations
@@ -89,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _figures(runs: list[Run], directory: Path, animation: bool) -> None:
     from popocp.platoon import plots
-    from popocp.plots import save_figure
+    from popocp.plotting.figures import save_figure
 
     for name, make in (("trajectories", plots.plot_trajectories), ("task_errors", plots.plot_task_errors),
                        ("distances", plots.plot_distances), ("conditioning", plots.plot_conditioning),

@@ -24,12 +24,12 @@ from typing import Any
 import numpy as np
 from scipy.interpolate import PchipInterpolator
 
-from popocp.io import apply_overrides
+from popocp.spec.loading import apply_overrides
 from popocp.platoon import tasks as task_functions
 from popocp.platoon.pinv import METHODS
 from popocp.platoon.priority import FORMS
 from popocp.platoon.vehicles import CONTROLLERS, Controller, Holonomic, Kanayama, LookAhead
-from popocp.validation import failure, package_schema, read_input, validate
+from popocp.spec.validation import failure, package_schema, read_input, validate
 
 #: Default priority of each task kind (1 is the highest).
 DEFAULT_PRIORITY = {"obstacle_avoidance": 1, "vehicle_avoidance": 1, "barycenter": 2, "variance": 3, "formation": 3}

@@ -25,13 +25,14 @@ import numpy as np
 from popocp.discretize.grid import Grid, PlaneGrid
 from popocp.discretize.mol import Discretization
 from popocp.discretize.schemes import SCHEMES
-from popocp.expr import Expression, ExpressionError, parse_expression
-from popocp.io import apply_overrides, read_controls_csv
+from popocp.spec.expressions import Expression, ExpressionError, parse_expression
+from popocp.io import read_controls_csv
+from popocp.spec.loading import apply_overrides
 from popocp.model import PopulationModel, Transition
-from popocp.validation import failure, package_schema, read_input, validate
+from popocp.spec.validation import failure, package_schema, read_input, validate
 
 TRANSCRIPTIONS = ("reduced", "multiple_shooting")
-"""Names accepted by ``transcription.method`` (see :mod:`popocp.direct`)."""
+"""Names accepted by ``transcription.method`` (see :mod:`popocp.optimize.direct`)."""
 
 DEFAULTS: dict[str, Any] = {
     "intervals": 100,
@@ -226,7 +227,7 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[tuple, int] 
         For the first problem found, with its key path and line.
     """
     fail = failure(source, lines)
-    validate(data, package_schema("popocp"), fail, "a spec")
+    validate(data, package_schema("popocp.spec"), fail, "a spec")
     merged = _with_defaults(data)
 
     parameters = merged.get("parameters", {})

@@ -41,9 +41,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from popocp.discretize.grid import Grid, PlaneGrid
-from popocp.result import SNAPSHOT_FRACTIONS, Result
-from popocp.solve import evaluate, reduced_problem
-from popocp.spec import Problem
+from popocp.optimize.result import SNAPSHOT_FRACTIONS, Result
+from popocp.optimize.solve import evaluate, reduced_problem
+from popocp.spec.problem import Problem
 
 #: Cells of the grid the initial positions are sampled from, on an interval.
 SAMPLING_CELLS = 100_000
@@ -57,8 +57,8 @@ SAMPLING_STRIP = 32
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-    from popocp.expr import Expression
-    from popocp.reduced import ReducedProblem
+    from popocp.spec.expressions import Expression
+    from popocp.optimize.reduced import ReducedProblem
 
 #: Velocity field of one state: ``(m, D)`` positions → ``(m, D)`` velocities.
 _Field = Callable[[np.ndarray], np.ndarray]

@@ -8,9 +8,9 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from popocp.direct.base import ipopt_options, make_solver, summarise
-from popocp.reduced import ReducedProblem
-from popocp.solution import Solution
+from popocp.optimize.direct.base import ipopt_options, make_solver, summarise
+from popocp.optimize.reduced import ReducedProblem
+from popocp.optimize.solution import Solution
 
 
 class _NumpyFunction(ca.Callback):

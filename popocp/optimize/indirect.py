@@ -26,8 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from popocp.reduced import ReducedProblem
-from popocp.solution import Solution
+from popocp.optimize.reduced import ReducedProblem
+from popocp.optimize.solution import Solution
 
 ARMIJO = 1e-4
 BACKTRACKS = 40

@@ -9,13 +9,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from popocp.direct import TRANSCRIPTIONS
+from popocp.optimize.direct import TRANSCRIPTIONS
 from popocp.errors import SpecError
-from popocp.indirect import NCGOptions, projected_ncg
-from popocp.reduced import ReducedProblem
-from popocp.result import Result, Start
-from popocp.solution import Solution
-from popocp.spec import Problem
+from popocp.optimize.indirect import NCGOptions, projected_ncg
+from popocp.optimize.reduced import ReducedProblem
+from popocp.optimize.result import Result, Start
+from popocp.optimize.solution import Solution
+from popocp.spec.problem import Problem
 
 METHODS = ("direct", "indirect")
 """``direct``: Ipopt on the spec's transcription; ``indirect``: the paper's adjoint method (projected NCG)."""
@@ -109,7 +109,7 @@ def solve(
     method
         ``"direct"``: the spec's transcription (``transcription.method``) and
         Ipopt. ``"indirect"``: the paper's method, forward and adjoint sweeps
-        with projected nonlinear conjugate gradient (:mod:`popocp.indirect`).
+        with projected nonlinear conjugate gradient (:mod:`popocp.optimize.indirect`).
     guess
         ``(K, C)`` initial controls; replaces the spec's guess and its random starts.
     multistart

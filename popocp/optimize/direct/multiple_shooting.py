@@ -8,9 +8,9 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from popocp.direct.base import ipopt_options, make_solver, summarise
-from popocp.reduced import ReducedProblem
-from popocp.solution import Solution
+from popocp.optimize.direct.base import ipopt_options, make_solver, summarise
+from popocp.optimize.reduced import ReducedProblem
+from popocp.optimize.solution import Solution
 
 #: MUMPS fill-reducing ordering METIS (5): measured 2.9× faster per iteration than the default choice on 100
 #: cells (upwind3); on 30 cells the default was about 30% faster (benchmarks/RESULTS.md). Override with

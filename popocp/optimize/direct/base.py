@@ -9,8 +9,8 @@ import casadi as ca
 import numpy as np
 
 from popocp.errors import SpecError
-from popocp.reduced import ReducedProblem
-from popocp.solution import Solution
+from popocp.optimize.reduced import ReducedProblem
+from popocp.optimize.solution import Solution
 
 #: Ipopt defaults. The tight tolerance lets the ε term of eq. (15) decide the
 #: controls on intervals where J does not depend on them.

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from popocp.solve import evaluate, reduced_problem, solve
-from popocp.spec import Problem
+from popocp.optimize.solve import evaluate, reduced_problem, solve
+from popocp.spec.problem import Problem
 
 DEFAULT_CELLS = (50, 100, 200, 400)
 
@@ -59,7 +59,7 @@ def convergence(
     schemes: Sequence[str] = ("upwind1", "upwind3", "upwind5"),
     reference_controls: np.ndarray | None = None,
     announce: Callable[[str], None] | None = None,
-) -> list[ConvergenceRow]:
+) -> ConvergenceStudy:
     """Solve on every grid (warm-started from the previous grid) and tabulate J.
 
     Parameters
@@ -73,6 +73,13 @@ def convergence(
     reference_controls
         A fixed control also evaluated on every grid (default: the optimum of
         the last scheme on the finest grid), isolating discretisation error.
+    announce
+        Called with a one-line message before each grid.
+
+    Returns
+    -------
+    ConvergenceStudy
+        One row per scheme and grid, with the observed orders.
     """
     rows: list[ConvergenceRow] = []
     optima: dict[tuple[str, int], np.ndarray] = {}
@@ -100,30 +107,51 @@ def convergence(
         for row, ref, p, q in zip(mine, reference, orders, reference_orders):
             finished.append(ConvergenceRow(**{**row.__dict__, "J_reference_control": ref, "order": p,
                                               "order_reference_control": q}))
-    return finished
+    return ConvergenceStudy(tuple(finished))
 
 
-def extrapolated(rows: Sequence[ConvergenceRow], scheme: str, reference: bool = False) -> float | None:
-    """Richardson-extrapolated J of one scheme (re-optimised, or of the reference control)."""
-    mine = [r for r in rows if r.scheme == scheme]
-    values = [r.J_reference_control if reference else r.J for r in mine]
-    order = (mine[-1].order_reference_control if reference else mine[-1].order) if mine else None
-    return richardson(values, order)
+@dataclass(frozen=True)
+class ConvergenceStudy:
+    """The rows of :func:`convergence`, with Richardson values and a table."""
 
+    rows: tuple[ConvergenceRow, ...]
 
-def format_table(rows: Sequence[ConvergenceRow]) -> str:
-    """Plain-text table (also valid Markdown)."""
-    lines = ["| scheme | cells | J (re-optimised) | order | J (reference control) | order | switching times [h] | iterations | wall [s] |",
-             "|---|---:|---:|---:|---:|---:|---|---:|---:|"]
-    for r in rows:
-        switches = "; ".join(f"{k}: {', '.join(f'{t:.3f}' for t in v)}" for k, v in r.switching_times.items() if v)
-        lines.append(f"| {r.scheme} | {r.cells} | {r.J:.6f} | {_fmt(r.order)} | {r.J_reference_control:.6f} | "
-                     f"{_fmt(r.order_reference_control)} | {switches} | {r.iterations} | {r.wall_time_s:.1f} |")
-    for scheme in dict.fromkeys(r.scheme for r in rows):
-        lines.append("")
-        lines.append(f"{scheme}: Richardson J (re-optimised) = {_fmt(extrapolated(rows, scheme), 6)}, "
-                     f"(reference control) = {_fmt(extrapolated(rows, scheme, reference=True), 6)}")
-    return "\n".join(lines)
+    @property
+    def schemes(self) -> tuple[str, ...]:
+        """The schemes, in the order they were run."""
+        return tuple(dict.fromkeys(r.scheme for r in self.rows))
+
+    def of(self, scheme: str) -> tuple[ConvergenceRow, ...]:
+        """The rows of one scheme, coarse to fine."""
+        return tuple(r for r in self.rows if r.scheme == scheme)
+
+    def extrapolated(self, scheme: str, reference: bool = False) -> float | None:
+        """Richardson-extrapolated J of one scheme (re-optimised, or of the reference control)."""
+        mine = self.of(scheme)
+        values = [r.J_reference_control if reference else r.J for r in mine]
+        order = (mine[-1].order_reference_control if reference else mine[-1].order) if mine else None
+        return richardson(values, order)
+
+    def summary(self) -> dict:
+        """The content of ``convergence.json``."""
+        return {"rows": [r.__dict__ for r in self.rows],
+                "richardson": {s: {"reoptimised": self.extrapolated(s), "reference_control":
+                                   self.extrapolated(s, reference=True)} for s in self.schemes}}
+
+    def table(self) -> str:
+        """Plain-text table (also valid Markdown)."""
+        lines = ["| scheme | cells | J (re-optimised) | order | J (reference control) | order | switching times [h] "
+                 "| iterations | wall [s] |",
+                 "|---|---:|---:|---:|---:|---:|---|---:|---:|"]
+        for r in self.rows:
+            switches = "; ".join(f"{k}: {', '.join(f'{t:.3f}' for t in v)}" for k, v in r.switching_times.items() if v)
+            lines.append(f"| {r.scheme} | {r.cells} | {r.J:.6f} | {_fmt(r.order)} | {r.J_reference_control:.6f} | "
+                         f"{_fmt(r.order_reference_control)} | {switches} | {r.iterations} | {r.wall_time_s:.1f} |")
+        for scheme in self.schemes:
+            lines.append("")
+            lines.append(f"{scheme}: Richardson J (re-optimised) = {_fmt(self.extrapolated(scheme), 6)}, "
+                         f"(reference control) = {_fmt(self.extrapolated(scheme, reference=True), 6)}")
+        return "\n".join(lines)
 
 
 def _fmt(value: float | None, digits: int = 2) -> str:

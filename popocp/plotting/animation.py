@@ -1,7 +1,7 @@
 """Animation of the densities over time: the paper's Figs. 4-5 as a movie.
 
 On an interval every state is a curve; in the plane a heatmap (see
-:func:`popocp.plots.plane_heatmap`). pyplot is imported only inside
+:func:`popocp.plotting.figures.plane_heatmap`). pyplot is imported only inside
 :func:`animate`, so importing popocp stays light.
 """
 
@@ -14,14 +14,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from popocp import plots
+from popocp.plotting import figures as plots
 
 if TYPE_CHECKING:
     from matplotlib.animation import FuncAnimation
     from matplotlib.artist import Artist
     from matplotlib.figure import Figure
 
-    from popocp.result import Result
+    from popocp.optimize.result import Result
 
 #: Heatmap panels per row of an animation in the plane.
 PLANE_COLUMNS = 3
@@ -39,7 +39,7 @@ def shown_states(result: Result, states: Sequence[str | int] | None = None) -> l
         A solved problem.
     states
         State names or indices; ``None`` selects every state whose density is
-        not identically zero (above :data:`popocp.plots.EMPTY_DENSITY` at some time).
+        not identically zero (above :data:`popocp.plotting.figures.EMPTY_DENSITY` at some time).
 
     Returns
     -------
@@ -83,7 +83,7 @@ def animate(result: Result, interval_ms: int = 80, states: Sequence[str | int] |
     row) shows its cell averages ``result.density(i, k)`` with x to the right
     and y up, on one colour scale over the whole horizon (with a colour bar);
     the state's terminal weight is drawn as contour lines and the obstacle
-    (:func:`popocp.plots.obstacle_mask`) in grey; the figure title shows the
+    (:func:`popocp.plotting.figures.obstacle_mask`) in grey; the figure title shows the
     current time.
 
     Parameters

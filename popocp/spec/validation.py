@@ -17,7 +17,8 @@ from typing import Any
 import jsonschema
 
 from popocp.errors import SpecError
-from popocp.io import apply_overrides, format_path, read_error, read_yaml
+from popocp.io import read_error
+from popocp.spec.loading import apply_overrides, format_path, read_yaml
 
 Fail = Callable[[Iterable[str | int], str], SpecError]
 

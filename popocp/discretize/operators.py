@@ -21,7 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from popocp.discretize.mol import Discretization
-from popocp.kernels import CSR
+from popocp.discretize.kernels import CSR
 
 #: The Horner divisors of the RK4 polynomial, in the order they are applied.
 HORNER = (4.0, 3.0, 2.0, 1.0)

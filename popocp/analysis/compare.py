@@ -8,9 +8,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from popocp.result import Result
-from popocp.solve import solve
-from popocp.spec import Problem
+from popocp.optimize.result import Result
+from popocp.optimize.solve import solve
+from popocp.spec.problem import Problem
 
 #: Relative J^ε difference below which the two methods count as having found the same optimum.
 SAME_OPTIMUM_RTOL = 1e-3

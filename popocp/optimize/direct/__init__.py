@@ -5,7 +5,7 @@ Two transcriptions, looked up by name from ``transcription.method``:
 ``reduced``
     Condensed (single-shooting) NLP in the controls only. The objective, its
     gradient (discrete adjoint) and its exact Hessian (forward sensitivities)
-    come from :class:`popocp.reduced.ReducedProblem` and are handed to Ipopt
+    come from :class:`popocp.optimize.reduced.ReducedProblem` and are handed to Ipopt
     as ``grad_f`` and ``hess_lag``. The dynamics constraints are eliminated;
     their multipliers are the discrete adjoint, which is what Ipopt would
     return for them in a full-space transcription at the same point. Fast:
@@ -23,9 +23,9 @@ same RK4 stepper, so at the same control they give the same J^ε to round-off.
 
 from __future__ import annotations
 
-from popocp.direct.base import Transcription
-from popocp.direct.multiple_shooting import MultipleShooting
-from popocp.direct.reduced_space import ReducedSpace
+from popocp.optimize.direct.base import Transcription
+from popocp.optimize.direct.multiple_shooting import MultipleShooting
+from popocp.optimize.direct.reduced_space import ReducedSpace
 
 TRANSCRIPTIONS: dict[str, type[Transcription]] = {
     ReducedSpace.name: ReducedSpace,

@@ -9,10 +9,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import yaml
 
-from popocp import __version__
+from popocp._version import __version__
 from popocp.io import write_atomic, write_controls_csv, write_json, write_npz
-from popocp.spec import Problem
-from popocp.switching import switching_times
+from popocp.spec.problem import Problem
+from popocp.optimize.switching import switching_times
 
 #: Snapshot times as fractions of T: 0.6, 1.2, 1.8, 2.4 and 3 h for the paper (Figs. 4-5).
 SNAPSHOT_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
@@ -55,7 +55,7 @@ class Result:
         J of the same controls re-simulated on ``fine_cells`` cells.
     multipliers
         ``(K, N*M)`` multipliers of the dynamics constraints (see
-        popocp.solution.Solution for the convention).
+        popocp.optimize.solution.Solution for the convention).
     cost_history
         ``(iterations + 1, 2)`` columns J and J^ε per iteration (indirect method), or None.
     """
@@ -93,7 +93,7 @@ class Result:
 
     @property
     def switching_times(self) -> dict[str, list[float]]:
-        """Control name → switching times in hours (see :func:`popocp.switching.switching_times`)."""
+        """Control name → switching times in hours (see :func:`popocp.optimize.switching.switching_times`)."""
         return {
             c.name: switching_times(self.controls[:, i], c.lower, c.upper, self.problem.interval)
             for i, c in enumerate(self.problem.controls)
@@ -144,7 +144,7 @@ class Result:
             write_atomic(directory / "cost_history.csv", "\n".join(rows) + "\n")
         write_npz(directory / "density.npz", **arrays)
         if figures:
-            from popocp import plots
+            from popocp.plotting import figures as plots
 
             plots.save_figures(self, directory)
         write_json(directory / "summary.json", self.summary())
@@ -152,7 +152,7 @@ class Result:
 
     def plot(self) -> Figure:
         """Controls (like the paper's Fig. 3) and density snapshots (Figs. 4-5); returns the figure."""
-        from popocp import plots
+        from popocp.plotting import figures as plots
 
         return plots.overview(self)
 
@@ -169,9 +169,9 @@ class Result:
         Returns
         -------
         matplotlib.animation.FuncAnimation
-            One frame per entry of ``t`` (see :func:`popocp.animation.animate`).
+            One frame per entry of ``t`` (see :func:`popocp.plotting.animation.animate`).
         """
-        from popocp import animation
+        from popocp.plotting import animation
 
         return animation.animate(self, interval_ms=interval_ms, states=states)
 

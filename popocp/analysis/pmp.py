@@ -34,11 +34,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from popocp.reduced import ReducedProblem
-from popocp.result import Result
-from popocp.solve import reduced_problem
-from popocp.spec import Problem
-from popocp.switching import switching_times
+from popocp.optimize.reduced import ReducedProblem
+from popocp.optimize.result import Result
+from popocp.optimize.solve import reduced_problem
+from popocp.spec.problem import Problem
+from popocp.optimize.switching import switching_times
 
 MULTIPLIER_CONVENTION = (
     "λ_k is CasADi's multiplier of g_k = Φ(ρ_k, u_k) − ρ_{k+1} in the Lagrangian f + λᵀg with f = −J^ε; "
@@ -380,7 +380,7 @@ def load_result_dir(directory: str | Path) -> tuple[Problem, np.ndarray, np.ndar
 
     from popocp.errors import SpecError
     from popocp.io import read_controls_csv
-    from popocp.spec import load
+    from popocp.spec.problem import load
 
     directory = Path(directory)
     for name in ("spec.yaml", "controls.csv", "summary.json"):

@@ -23,8 +23,8 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
     from matplotlib.image import AxesImage
 
-    from popocp.result import Result
-    from popocp.spec import Problem
+    from popocp.optimize.result import Result
+    from popocp.spec.problem import Problem
 
 #: A state whose density never exceeds this (in absolute value) counts as empty and is not drawn.
 EMPTY_DENSITY = 1e-9
@@ -179,7 +179,7 @@ def obstacle_mask(problem: Problem) -> np.ndarray:
     Returns
     -------
     numpy.ndarray
-        ``(nx, ny)`` booleans, like :meth:`popocp.result.Result.density`.
+        ``(nx, ny)`` booleans, like :meth:`popocp.optimize.result.Result.density`.
     """
     X, Y = problem.grid().centers
     moving = []
@@ -227,7 +227,7 @@ def plane_heatmap(ax: Axes, problem: Problem, density: np.ndarray, scale: Normal
     problem
         The problem (for its rectangle).
     density
-        ``(nx, ny)`` cell averages, as :meth:`popocp.result.Result.density`; each
+        ``(nx, ny)`` cell averages, as :meth:`popocp.optimize.result.Result.density`; each
         cell is drawn as one flat rectangle (transposed, origin lower left).
     scale
         The colour scale (see :func:`colour_scale`).

@@ -35,7 +35,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from popocp.discretize.mol import Discretization
-from popocp.operators import HORNER, Generator, GeneratorFamily
+from popocp.discretize.operators import HORNER, Generator, GeneratorFamily
 
 
 @dataclass(frozen=True)

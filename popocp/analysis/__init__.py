@@ -1,0 +1,1 @@
+"""What proves a result: the minimum-principle checker, the Monte Carlo robots, method comparison, grid convergence."""

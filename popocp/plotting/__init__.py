@@ -1,0 +1,1 @@
+"""Every figure and animation; the only subpackage that imports matplotlib's pyplot."""

@@ -1,0 +1,113 @@
+"""Reading YAML inputs with the line of every key path, and ``key.path=value`` settings."""
+
+from __future__ import annotations
+
+import copy
+import re
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+import yaml
+
+from popocp.errors import SpecError
+
+Path_ = tuple[str | int, ...]
+
+_OVERRIDE_TOKEN = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)|\[(\d+)\]")
+_PLAIN_KEY = re.compile(r"[^\s.\[\]'\"]+")
+
+
+def format_path(path: Iterable[str | int]) -> str:
+    """``("states", 2, "initial")`` → ``"states[2].initial"``."""
+    out = ""
+    for part in path:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        elif not (isinstance(part, str) and _PLAIN_KEY.fullmatch(part) and part.isprintable()):
+            out += f"[{part!r}]"  # keeps the message on one line (keys with newlines, dots, ...)
+        else:
+            out += f".{part}" if out else part
+    return out
+
+
+def read_yaml(text: str, source: str) -> tuple[Any, dict[Path_, int]]:
+    """Parse YAML text and map every key path to its 1-based line.
+
+    Raises
+    ------
+    SpecError
+        On a YAML syntax error or a duplicate key.
+    """
+    try:
+        root = yaml.compose(text, Loader=yaml.SafeLoader)
+        data = yaml.safe_load(text)
+        lines: dict[Path_, int] = {}
+        if root is not None:
+            _record_lines(root, (), lines, source)
+    except yaml.YAMLError as error:
+        mark = getattr(error, "problem_mark", None)
+        problem = getattr(error, "problem", None) or str(error).splitlines()[0]
+        raise SpecError(f"invalid YAML: {problem}", source=source, line=None if mark is None else mark.line + 1) from None
+    except SpecError:
+        raise
+    except RecursionError:
+        raise SpecError("invalid YAML: nested too deeply", source=source) from None
+    except ValueError as error:  # e.g. an integer with more than 4300 digits
+        raise SpecError(f"invalid YAML: {str(error).split(';')[0]}", source=source) from None
+    return data, lines
+
+
+def _record_lines(node: yaml.Node, path: Path_, lines: dict[Path_, int], source: str) -> None:
+    lines[path] = node.start_mark.line + 1
+    if isinstance(node, yaml.MappingNode):
+        seen = set()
+        for key_node, value_node in node.value:
+            key = key_node.value
+            if key in seen:
+                raise SpecError("duplicate key", source=source, path=format_path((*path, key)),
+                                line=key_node.start_mark.line + 1)
+            seen.add(key)
+            _record_lines(value_node, (*path, key), lines, source)
+    elif isinstance(node, yaml.SequenceNode):
+        for index, item in enumerate(node.value):
+            _record_lines(item, (*path, index), lines, source)
+
+
+def apply_overrides(data: dict, overrides: Mapping[str, Any] | Iterable[str]) -> dict:
+    """Return a copy of ``data`` with ``key.path=value`` settings applied.
+
+    ``overrides`` is either a mapping ``{"discretization.cells": 200}`` or
+    strings ``"discretization.cells=200"`` (values parsed as YAML scalars).
+    List items are addressed as ``controls[0].max``.
+    """
+    data = copy.deepcopy(data)  # YAML data may hold dates etc. that JSON cannot
+    items = overrides.items() if isinstance(overrides, Mapping) else (_split_override(o) for o in overrides)
+    for key, value in items:
+        tokens = [int(index) if index else name for name, index in _OVERRIDE_TOKEN.findall(key)]
+        if not tokens or format_path(tokens) != key.replace(" ", ""):
+            raise SpecError(f"cannot parse setting {key!r} (expected e.g. discretization.cells or controls[0].max)",
+                            source="--set")
+        target: Any = data
+        for depth, token in enumerate(tokens[:-1]):
+            try:
+                if isinstance(token, int):
+                    target = target[token]
+                else:
+                    target = target.setdefault(token, {})
+            except (IndexError, KeyError, TypeError, AttributeError):
+                raise SpecError("no such item", source="--set", path=format_path(tokens[: depth + 1])) from None
+        try:
+            target[tokens[-1]] = value
+        except (IndexError, TypeError):
+            raise SpecError("no such item", source="--set", path=key) from None
+    return data
+
+
+def _split_override(text: str) -> tuple[str, Any]:
+    key, sep, value = text.partition("=")
+    if not sep:
+        raise SpecError(f"setting {text!r} has no '=' (expected key.path=value)", source="--set")
+    try:
+        return key.strip(), yaml.safe_load(value)
+    except yaml.YAMLError:
+        raise SpecError(f"cannot parse the value of {key.strip()!r}", source="--set") from None
