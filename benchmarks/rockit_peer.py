@@ -18,12 +18,17 @@ def solve_with_rockit(problem, ipopt: dict | None = None) -> dict:
     """Build and solve the OCP; returns timings, iterations and J^ε."""
     from rockit import MultipleShooting, Ocp
 
+    import scipy.sparse as sp
+
     from popocp.optimize.solve import reduced_problem
 
     clock = time.perf_counter()
     reduced = reduced_problem(problem)
     disc = reduced.discretization
-    a0, controls = disc.operators
+    identity = sp.identity(disc.grid.size)  # A(u) = T + (F_0 + Σ_c u_c G_c) ⊗ I, assembled for rockit
+    constant, per_control = disc.model.switching_matrices
+    a0 = disc.transport + sp.kron(constant, identity)
+    controls = [sp.kron(g, identity) for g in per_control]
     ocp = Ocp(T=problem.horizon)
     rho = ocp.state(disc.size)
     u = ocp.control(problem.model.n_controls)
@@ -34,8 +39,8 @@ def solve_with_rockit(problem, ipopt: dict | None = None) -> dict:
     ocp.subject_to(ocp.at_t0(rho) == disc.initial_state)
     for c, control in enumerate(problem.controls):
         ocp.subject_to(control.lower <= (u[c] <= control.upper))
-    ocp.add_objective(-ca.dot(ca.DM(disc.terminal_weights), ocp.at_tf(rho)))
-    ocp.add_objective(problem.epsilon * ocp.integral(ca.sumsqr(u)))
+    ocp.add_objective(-ca.dot(ca.DM(reduced.objective.terminal[0].omega), ocp.at_tf(rho)))
+    ocp.add_objective(problem.objective.epsilon * ocp.integral(ca.sumsqr(u)))
     ocp.set_initial(u, problem.default_guess()[0])
     ocp.solver("ipopt", {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
                          "ipopt.tol": 1e-10, "ipopt.max_iter": 500, "ipopt.mu_strategy": "adaptive", **(ipopt or {})})

@@ -14,13 +14,12 @@ def main() -> None:
     job = json.loads(sys.argv[1])
     clock = time.perf_counter()
     import popocp
-    from popocp.optimize.solve import reduced_problem
 
     out: dict = {"import_s": time.perf_counter() - clock}
     clock = time.perf_counter()
     problem = popocp.load(job["spec"], job.get("settings", []))
     out["load_s"] = time.perf_counter() - clock
-    out["cells"] = problem.cells
+    out["cells"] = problem.discretization.cells
     if job["kind"] == "profile":
         out.update(profile(problem))
     elif job["kind"] == "montecarlo":
@@ -38,8 +37,7 @@ def main() -> None:
         out.update(solve_with_rockit(problem, job.get("ipopt")))
     else:
         clock = time.perf_counter()
-        reduced = reduced_problem(problem)
-        reduced.objective(problem.default_guess())  # builds the operators once
+        popocp.evaluate(problem, problem.default_guess())  # discretises and runs one forward sweep
         out["build_s"] = time.perf_counter() - clock
         clock = time.perf_counter()
         result = popocp.solve(problem, job["method"])
@@ -50,7 +48,7 @@ def main() -> None:
                 result.save(Path(directory) / "run")
             out["write_s"] = time.perf_counter() - clock
         out.update({"iterations": result.iterations, "J": result.J, "J_eps": result.J_eps, "J_fine": result.J_fine,
-                    "status": result.status, "steps": result.steps_per_interval, "winner": result.winner,
+                    "status": result.status, "steps": result.steps_per_interval, "winner": result.starts[result.winner].label,
                     "starts": len(result.starts)})
     out["peak_memory_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(json.dumps(out))
@@ -58,21 +56,15 @@ def main() -> None:
 
 def profile(problem) -> dict:
     """Where the time of one direct solve goes: NCG presolve, Ipopt's callbacks, and Ipopt itself (KKT)."""
-    from popocp.optimize.direct import ReducedSpace
-    from popocp.optimize.indirect import NCGOptions, projected_ncg
-    from popocp.optimize.solve import reduced_problem
+    import popocp
 
-    reduced = reduced_problem(problem)
-    clock = time.perf_counter()
-    guess = projected_ncg(reduced, problem.default_guess(), NCGOptions(**problem.ncg_options))
-    presolve = time.perf_counter() - clock
-    clock = time.perf_counter()
-    solution = ReducedSpace().solve(reduced, guess.controls, problem.ipopt_options, False)
-    ipopt = time.perf_counter() - clock
+    result = popocp.solve(problem, multistart=False)
+    solution = result.starts[0].solution
     stats = solution.stats
     callbacks = {name: stats.get(f"t_wall_{name}", 0.0) for name in ("nlp_f", "nlp_grad_f", "nlp_hess_l")}
-    return {"presolve_s": presolve, "ipopt_s": ipopt, **{f"{k}_s": v for k, v in callbacks.items()},
-            "ipopt_internal_s": ipopt - sum(callbacks.values()), "iterations": solution.iterations,
+    return {"presolve_s": solution.presolve.wall_time_s, "ipopt_s": solution.wall_time_s,
+            **{f"{k}_s": v for k, v in callbacks.items()},
+            "ipopt_internal_s": solution.wall_time_s - sum(callbacks.values()), "iterations": solution.iterations,
             "hessian_calls": stats.get("n_call_nlp_hess_l"), "gradient_calls": stats.get("n_call_nlp_grad_f")}
 
 

@@ -31,6 +31,8 @@ _PUBLIC = {
     "SpecWarning": "popocp.spec.problem",
     "SpecError": "popocp.errors",
     "solve": "popocp.optimize.solve",
+    "evaluate": "popocp.optimize.solve",
+    "Evaluation": "popocp.optimize.solve",
     "Result": "popocp.optimize.result",
     "Solution": "popocp.optimize.solution",
     "check": "popocp.analysis.pmp",
@@ -42,6 +44,8 @@ _PUBLIC = {
     "Comparison": "popocp.analysis.compare",
     "convergence": "popocp.analysis.convergence",
     "ConvergenceStudy": "popocp.analysis.convergence",
+    "observed_order": "popocp.analysis.convergence",
+    "richardson": "popocp.analysis.convergence",
     "read_controls": "popocp.io",
 }
 
@@ -63,11 +67,11 @@ def __dir__() -> list[str]:
 if TYPE_CHECKING:
     from popocp.analysis.agents import AgentSimulation, simulate
     from popocp.analysis.compare import Comparison, compare
-    from popocp.analysis.convergence import ConvergenceStudy, convergence
+    from popocp.analysis.convergence import ConvergenceStudy, convergence, observed_order, richardson
     from popocp.analysis.pmp import CheckOptions, CheckReport, check
     from popocp.errors import SpecError
     from popocp.io import read_controls
     from popocp.optimize.result import Result
     from popocp.optimize.solution import Solution
-    from popocp.optimize.solve import solve
+    from popocp.optimize.solve import Evaluation, evaluate, solve
     from popocp.spec.problem import Problem, SpecWarning, build_problem, load

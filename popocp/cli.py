@@ -17,6 +17,7 @@ from pathlib import Path
 
 from popocp._version import __version__
 from popocp.errors import SpecError
+from popocp.optimize.registry import METHODS
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -32,8 +33,8 @@ def _parser() -> argparse.ArgumentParser:
     solve = commands.add_parser("solve", help="solve a problem and write summary.json, controls.csv, density.npz, figures")
     common(solve)
     solve.add_argument("-o", "--output", type=Path, help="output directory (default: runs/<problem name>)")
-    solve.add_argument("--method", choices=["direct", "indirect"], default="direct",
-                       help="direct: Ipopt on the spec's transcription; indirect: the paper's adjoint method (NCG)")
+    solve.add_argument("--method", choices=list(METHODS), default="direct",
+                       help="; ".join(f"{name}: {text}" for name, text in METHODS.items()))
     solve.add_argument("--guess", type=Path, metavar="CONTROLS.csv", help="initial guess (replaces the spec's)")
     solve.add_argument("--quiet", action="store_true", help="do not show Ipopt's iterations")
     solve.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
@@ -131,12 +132,12 @@ def _summary_text(result, directory: Path) -> str:
     lines = [
         "",
         (f"problem      {result.problem.name}  ({result.method}/{result.transcription}, "
-         f"{result.problem.grid_label(result.problem.grid_shape)} cells, {result.problem.scheme}, {result.problem.intervals} intervals)"),
+         f"{result.problem.discretization.label} cells, {result.problem.discretization.scheme}, {result.problem.intervals} intervals)"),
         f"status       {result.status}  ({'success' if result.success else 'NOT CONVERGED'})",
         f"J            {result.J:.6f}",
         f"J_eps        {result.J_eps:.6f}",
         f"J_fine       {result.J_fine:.6f}  ({result.fine_cells} cells)",
-        f"iterations   {result.iterations}  (winning start: {result.winner})",
+        f"iterations   {result.iterations}  (winning start: {result.starts[result.winner].label})",
         f"wall time    {result.wall_time_s:.1f} s",
         f"mass out     {result.mass_out:.3g}   min density {result.min_density:.3g}",
     ]

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -48,7 +49,6 @@ class PopulationModel:
     control_upper: np.ndarray
     velocities: tuple[tuple[Field, ...], ...]
     initial_densities: tuple[Field, ...]
-    weights: tuple[Field, ...]
     transitions: tuple[Transition, ...]
 
     @property
@@ -66,8 +66,9 @@ class PopulationModel:
         """Number of controls."""
         return len(self.control_names)
 
+    @cached_property
     def switching_matrices(self) -> tuple[np.ndarray, np.ndarray]:
-        """Return ``F_0`` (N, N) and ``G`` (C, N, N) with ``F_u(u) = F_0 + Σ_c u_c G_c`` (eq. (2))."""
+        """``F_0`` (N, N) and ``G`` (C, N, N) with ``F_u(u) = F_0 + Σ_c u_c G_c`` (eq. (2)); read-only."""
         n = self.n_states
         constant = np.zeros((n, n))
         per_control = np.zeros((self.n_controls, n, n))
@@ -78,16 +79,17 @@ class PopulationModel:
                 matrix, rate = per_control[transition.control], 1.0
             matrix[transition.target, transition.source] += rate
             matrix[transition.source, transition.source] -= rate
+        constant.flags.writeable = per_control.flags.writeable = False
         return constant, per_control
 
     def switching_matrix(self, u: np.ndarray) -> np.ndarray:
         """``F_u(u)`` of eq. (2) for one control value ``u`` (C,)."""
-        constant, per_control = self.switching_matrices()
+        constant, per_control = self.switching_matrices
         return constant + np.tensordot(np.asarray(u, dtype=float), per_control, axes=1)
 
     def max_exit_rate(self) -> float:
         """Largest total rate out of any state over the control box (for step-size choice)."""
-        constant, per_control = self.switching_matrices()
+        constant, per_control = self.switching_matrices
         worst = -np.diag(constant) + np.sum(
             np.maximum(-np.diagonal(per_control, axis1=1, axis2=2) * self.control_upper[:, None],
                        -np.diagonal(per_control, axis1=1, axis2=2) * self.control_lower[:, None]),

@@ -23,7 +23,8 @@ def gaussian(x, centre):
 def transport_error(scheme: str, cells: int, velocity: float) -> float:
     problem = two_state_problem(va=velocity, scheme=scheme, cells=cells)
     disc = problem.discretize()
-    reduced = ReducedProblem(disc, problem.intervals, problem.horizon, 0.0, disc.rk4_steps(problem.interval, 0.05))
+    reduced = ReducedProblem(disc, problem.intervals, problem.horizon, problem.objective.on(disc, problem.interval),
+                             disc.rk4_steps(problem.interval, 0.05))
     final = reduced.forward(np.zeros((problem.intervals, 2)))[-1][:cells]
     exact = disc.grid.cell_averages(lambda x: gaussian(x, 1.5 + velocity * problem.horizon))
     return float(np.sum(np.abs(final - exact)) * disc.grid.dx)
@@ -42,7 +43,7 @@ def test_pure_transport_is_a_shift_converging_at_the_scheme_order(scheme, veloci
 def test_pure_switching_follows_the_matrix_exponential():
     problem = two_state_problem(va=0.0, vb=0.0, cells=30)
     disc = problem.discretize()
-    reduced = ReducedProblem(disc, problem.intervals, problem.horizon, 0.0, 20)
+    reduced = ReducedProblem(disc, problem.intervals, problem.horizon, problem.objective.on(disc, problem.interval), 20)
     rng = np.random.default_rng(1)
     controls = rng.uniform(0, 1, size=(problem.intervals, 2))
     final = reduced.forward(controls)[-1].reshape(2, -1)

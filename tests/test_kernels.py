@@ -39,17 +39,18 @@ def test_generator_against_the_assembled_matrix():
     h = 0.07
     family = GeneratorFamily.build(disc, h)
     u = np.array([0.3, 0.8])
-    a0, per_control = disc.operators
-    dense = (a0 + u[0] * per_control[0] + u[1] * per_control[1]).toarray()
+    identity = np.eye(disc.grid.size)  # the generator assembled independently: T + Σ (F_0 + Σ_c u_c G_c) ⊗ I
+    constant, switching = disc.model.switching_matrices
+    per_control = [np.kron(g, identity) for g in switching]
+    dense = disc.transport.toarray() + np.kron(constant, identity) + u[0] * per_control[0] + u[1] * per_control[1]
     rng = np.random.default_rng(7)
     x, block = rng.normal(size=dense.shape[0]), rng.normal(size=(dense.shape[0], 3))
     for transpose, matrix in ((False, dense), (True, dense.T)):
         generator = family.at(u, transpose)
         np.testing.assert_allclose(generator @ x, matrix @ x, rtol=1e-13, atol=1e-13)
         np.testing.assert_allclose(generator @ block, matrix @ block, rtol=1e-13, atol=1e-13)
-        np.testing.assert_allclose(family.matrix(u, transpose).toarray(), matrix, rtol=1e-14, atol=1e-14)
         taylor = sum(np.linalg.matrix_power(h * matrix, m) / math.factorial(m) for m in range(5))
         np.testing.assert_allclose(generator.rk4(block), taylor @ block, rtol=1e-12, atol=1e-13)
-        directions = [b.toarray().T if transpose else b.toarray() for b in per_control]
+        directions = [b.T if transpose else b for b in per_control]
         np.testing.assert_allclose(generator.along(x), np.array([d @ x for d in directions]).T, atol=1e-14)
         np.testing.assert_allclose(generator.along(block), np.array([d @ block for d in directions]), atol=1e-14)

@@ -9,6 +9,7 @@ from scipy.special import erf
 
 import popocp
 from popocp.errors import SpecError
+from popocp.discretize.operators import casadi_interval_map
 from popocp.optimize.solve import reduced_problem
 
 from .conftest import extruded_problem, two_state_problem
@@ -59,7 +60,7 @@ def test_a_problem_without_y_motion_gives_the_one_dimensional_answer():
     one, two = reduced_problem(line), reduced_problem(plane)
     assert one.steps == two.steps
     controls = np.random.default_rng(1).uniform(0, 1, size=(line.intervals, 2))
-    np.testing.assert_allclose(two.objective(controls), one.objective(controls), rtol=1e-12)
+    np.testing.assert_allclose(two.objective_value(controls), one.objective_value(controls), rtol=1e-12)
     np.testing.assert_allclose(two.gradient(controls), one.gradient(controls), rtol=1e-9, atol=1e-14)
     result_line = popocp.solve(line, "indirect", multistart=False)
     result_plane = popocp.solve(plane, "indirect", multistart=False)
@@ -86,15 +87,15 @@ def test_gradient_and_hessian_in_the_plane():
     rng = np.random.default_rng(3)
     u = rng.uniform(0.1, 0.9, size=(problem.intervals, 2))
     direction = rng.normal(size=u.shape)
-    base, slope = reduced.objective(u), np.sum(reduced.gradient(u) * direction)
-    remainders = [abs(reduced.objective(u + h * direction) - base - h * slope) for h in (1e-2, 5e-3, 2.5e-3)]
+    base, slope = reduced.objective_value(u), np.sum(reduced.gradient(u) * direction)
+    remainders = [abs(reduced.objective_value(u + h * direction) - base - h * slope) for h in (1e-2, 5e-3, 2.5e-3)]
     np.testing.assert_allclose(np.log2(np.array(remainders[:-1]) / np.array(remainders[1:])), 2.0, atol=0.1)
 
     disc = reduced.discretization
-    step = disc.casadi_rk4(reduced.interval, reduced.steps)
+    step = casadi_interval_map(reduced.operators, reduced.steps)
     symbols = ca.MX.sym("u", 2, problem.intervals)
     final = step.fold(problem.intervals)(ca.DM(disc.initial_state), symbols)
-    objective = ca.dot(ca.DM(disc.terminal_weights), final) - problem.epsilon * reduced.interval * ca.sumsqr(symbols)
+    objective = ca.dot(ca.DM(np.concatenate([disc.grid.functional_weights(w) for w in problem.objective.terminal[0].weights])), final) - problem.objective.epsilon * reduced.interval * ca.sumsqr(symbols)
     hessian = ca.Function("h", [symbols], [ca.hessian(objective, ca.vec(symbols))[0]])
     expected = np.asarray(hessian(u.T))  # casadi's vec is column-major: index c + 2k, as popocp's k*C + c
     np.testing.assert_allclose(reduced.hessian(u), expected, rtol=1e-7, atol=1e-10 * np.abs(expected).max())

@@ -5,6 +5,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from popocp.discretize.operators import casadi_interval_map
 from popocp.optimize.solve import reduced_problem
 
 from .conftest import two_state_problem
@@ -20,8 +21,8 @@ def test_gradient_passes_the_taylor_test():
     rng = np.random.default_rng(3)
     u = rng.uniform(0.1, 0.9, size=(problem.intervals, 2))
     direction = rng.normal(size=u.shape)
-    base, slope = reduced.objective(u), np.sum(reduced.gradient(u) * direction)
-    remainders = [abs(reduced.objective(u + h * direction) - base - h * slope) for h in (1e-2, 5e-3, 2.5e-3)]
+    base, slope = reduced.objective_value(u), np.sum(reduced.gradient(u) * direction)
+    remainders = [abs(reduced.objective_value(u + h * direction) - base - h * slope) for h in (1e-2, 5e-3, 2.5e-3)]
     orders = np.log2(np.array(remainders[:-1]) / np.array(remainders[1:]))
     np.testing.assert_allclose(orders, 2.0, atol=0.1)
 
@@ -29,10 +30,10 @@ def test_gradient_passes_the_taylor_test():
 def test_gradient_equals_casadi_automatic_differentiation():
     problem, reduced = small()
     disc = reduced.discretization
-    step = disc.casadi_rk4(reduced.interval, reduced.steps)
+    step = casadi_interval_map(reduced.operators, reduced.steps)
     u = ca.MX.sym("u", 2, problem.intervals)
     final = step.fold(problem.intervals)(ca.DM(disc.initial_state), u)
-    objective = ca.dot(ca.DM(disc.terminal_weights), final) - problem.epsilon * reduced.interval * ca.sumsqr(u)
+    objective = ca.dot(ca.DM(np.concatenate([disc.grid.functional_weights(w) for w in problem.objective.terminal[0].weights])), final) - problem.objective.epsilon * reduced.interval * ca.sumsqr(u)
     gradient = ca.Function("g", [u], [ca.gradient(objective, u)])
     controls = np.random.default_rng(4).uniform(0, 1, size=(problem.intervals, 2))
     expected = np.asarray(gradient(controls.T)).T

@@ -57,11 +57,11 @@ def test_ipopt_multipliers_equal_the_discrete_adjoint(small_solutions):
 def test_result_values_are_consistent(small_solutions):
     problem, results = small_solutions
     result = results["reduced"]
-    again = evaluate(reduced_problem(problem), result.controls)
+    again = evaluate(problem, result.controls)
     assert result.J == pytest.approx(again.J, rel=1e-14)
-    assert result.J_eps == pytest.approx(result.J - problem.epsilon * problem.interval * np.sum(result.controls**2))
-    assert result.rho.shape == (2, problem.intervals + 1, problem.cells)
-    assert result.fine_cells == 16 * problem.cells
+    assert result.J_eps == pytest.approx(result.J - problem.objective.epsilon * problem.interval * np.sum(result.controls**2))
+    assert result.rho.shape == (2, problem.intervals + 1, problem.discretization.cells)
+    assert result.fine_cells == 16 * problem.discretization.cells
     assert result.J_fine == pytest.approx(result.J, rel=0.05)
 
 
@@ -84,7 +84,7 @@ def test_cli_solve_writes_every_output_file(tmp_path):
     # the written controls reproduce the reported J when read back
     problem = popocp.load(PAPER_SPEC, ["discretization.cells=40"])
     controls = popocp.io.read_controls_csv(out / "controls.csv", problem.control_names, 3.0, 100)
-    assert evaluate(reduced_problem(problem), controls).J == pytest.approx(summary["J"], rel=1e-12)
+    assert evaluate(problem, controls).J == pytest.approx(summary["J"], rel=1e-12)
 
 
 @pytest.mark.parametrize("spec", DENSITY_SPECS, ids=lambda p: p.stem)
@@ -113,9 +113,9 @@ def test_paper_problem_default_settings_has_the_reported_structure():
 
 
 def test_ipopt_options_read_numbers_written_without_a_dot():
-    from popocp.optimize.direct.base import ipopt_options
+    from popocp.optimize.direct.base import Ipopt
 
-    options = ipopt_options({"mu_init": "1e-9", "max_iter": "50", "mu_strategy": "adaptive"}, verbose=False)
+    options = Ipopt().options({"mu_init": "1e-9", "max_iter": "50", "mu_strategy": "adaptive"}, verbose=False)
     assert options["ipopt.mu_init"] == 1e-9 and isinstance(options["ipopt.mu_init"], float)
     assert options["ipopt.max_iter"] == 50 and isinstance(options["ipopt.max_iter"], int)
     assert options["ipopt.mu_strategy"] == "adaptive"

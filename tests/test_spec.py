@@ -80,10 +80,10 @@ def test_paper_spec_loads_with_the_papers_values():
     assert problem.state_names == ("left", "right", "stop")
     assert problem.control_names == NAMES
     assert (problem.lower, problem.upper, problem.horizon, problem.intervals) == (0.0, 5.0, 3.0, 100)
-    assert problem.epsilon == 1e-7
+    assert problem.objective.epsilon == 1e-7
     assert [(c.lower, c.upper, c.guess) for c in problem.controls] == [(0.0, 2.0, 0.5)] * 3
-    assert (problem.cells, problem.scheme, problem.transcription) == (128, "upwind5", "reduced")
-    assert problem.multistart_shifts == (-3, 3)
+    assert (problem.discretization.cells, problem.discretization.scheme, problem.transcription.method) == (128, "upwind5", "reduced")
+    assert problem.multistart.shifts == (-3, 3)
     assert problem.source == str(PAPER)
     np.testing.assert_array_equal(problem.default_guess(), np.full((100, 3), 0.5))
 
@@ -493,9 +493,9 @@ def test_settings_on_a_spec_with_a_date_value(tmp_path):
 
 def test_setting_changes_cells():
     problem = popocp.load(PAPER, ["discretization.cells=120"])
-    assert problem.cells == 120
+    assert problem.discretization.cells == 120
     assert problem.data["discretization"]["cells"] == 120
-    assert popocp.load(PAPER).cells == 128
+    assert popocp.load(PAPER).discretization.cells == 128
 
 
 def test_setting_changes_a_control_bound():
@@ -506,8 +506,8 @@ def test_setting_changes_a_control_bound():
 
 def test_settings_as_a_mapping_and_new_keys():
     problem = popocp.load(PAPER, {"solver.ipopt.max_iter": 5, "epsilon": 0})
-    assert problem.ipopt_options == {"max_iter": 5}
-    assert problem.epsilon == 0.0
+    assert problem.solver.options == {"max_iter": 5}
+    assert problem.objective.epsilon == 0.0
 
 
 def test_setting_changes_the_hash():
@@ -548,8 +548,8 @@ def test_setting_an_invalid_value_names_the_spec():
 def test_with_settings():
     problem = popocp.load(PAPER)
     changed = problem.with_settings({"discretization.scheme": "upwind3"})
-    assert changed.scheme == "upwind3"
-    assert problem.scheme == "upwind5"
+    assert changed.discretization.scheme == "upwind3"
+    assert problem.discretization.scheme == "upwind5"
     assert problem.data["discretization"]["scheme"] == "upwind5"
     assert problem.with_settings(["intervals=50"]).intervals == 50
     with pytest.raises(SpecError) as info:
@@ -773,7 +773,7 @@ def test_fuzz_build_problem_returns_problem_or_spec_error(data):
     # whatever was accepted must be usable
     assert isinstance(problem, Problem)
     assert math.isfinite(problem.horizon) and problem.horizon > 0
-    assert problem.intervals >= 1 and problem.cells >= 1
+    assert problem.intervals >= 1 and problem.discretization.cells >= 1
     assert math.isfinite(problem.lower) and problem.lower < problem.upper and math.isfinite(problem.upper)
     assert all(0 <= c.lower <= c.guess <= c.upper and math.isfinite(c.upper) for c in problem.controls)
     assert len(set(problem.state_names)) == len(problem.states) >= 2

@@ -41,7 +41,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from popocp.discretize.grid import Grid, PlaneGrid
-from popocp.optimize.result import SNAPSHOT_FRACTIONS, Result
+from popocp.optimize.result import SNAPSHOT_FRACTIONS, Result, problem_and_controls
+from popocp.spec.problem import grid_label
 from popocp.optimize.solve import evaluate, reduced_problem
 from popocp.spec.problem import Problem
 
@@ -176,7 +177,7 @@ class AgentSimulation:
     @property
     def _fine_grid(self) -> str:
         """The fine grid's cells per axis, e.g. ``800`` or ``128×128``."""
-        return self.problem.grid_label(self.problem.refined_shape(self.problem.fine_factor))
+        return grid_label(self.problem.discretization.fine_shape)
 
     def plot(self) -> Figure:
         """Histograms against the PDE density at the snapshot times (like the paper's Figs. 4-5).
@@ -276,19 +277,16 @@ def simulate(
         (or non-positive, non-finite) ``dt`` when a velocity varies in space.
     """
     clock = time.perf_counter()
-    problem, controls = (source.problem, source.controls) if isinstance(source, Result) else (source, controls)
-    if controls is None:
-        raise ValueError("simulate(problem, controls): controls are required with a Problem")
+    problem, controls = problem_and_controls(source, controls)
     if robots < 1:
         raise ValueError(f"robots must be positive (got {robots})")
-    controls = np.asarray(controls, dtype=float)
     motion = _motion(problem, dt)
     edges = _bin_edges(problem, bins)
     rng = np.random.default_rng(seed)
     state, positions = _initial(problem, robots, rng)
     coordinates = list(positions.T)  # views: one array per axis
     alive = np.ones(robots, dtype=bool)
-    fine = reduced_problem(problem, cells=problem.refined_shape(problem.fine_factor))
+    fine = reduced_problem(problem, cells=problem.discretization.fine_shape)
     fine_states = fine.forward(controls)
     snapshot_index = sorted({round(f * problem.intervals) for f in SNAPSHOT_FRACTIONS})
     snapshots = []
@@ -298,12 +296,12 @@ def simulate(
         if k + 1 in snapshot_index:
             snapshots.append(_snapshot((k + 1) * problem.interval, state, coordinates, alive, edges, fine,
                                        fine_states[k + 1], robots))
-    values = _terminal_values(problem, state, coordinates, alive)
-    coarse = evaluate(reduced_problem(problem), controls)
+    values = problem.objective.of_robots(state, coordinates, alive)
+    coarse = evaluate(problem, controls)
     return AgentSimulation(
         problem=problem, robots=robots, seed=seed,
         J_mc=float(values.mean()), standard_error=float(values.std(ddof=1) / np.sqrt(robots)) if robots > 1 else 0.0,
-        J=coarse.J, J_fine=fine.terminal_value(fine_states), fine_cells=fine.discretization.grid.size,
+        J=coarse.J, J_fine=fine.objective.terminal_value(fine_states[-1]), fine_cells=fine.discretization.grid.size,
         lost=int(robots - alive.sum()), bin_edges=edges[0] if problem.dimension == 1 else edges,
         snapshots=tuple(snapshots), wall_time_s=time.perf_counter() - clock, exact=motion.exact, dt=motion.dt,
         final_states=np.where(alive, state, -1), final_positions=positions[:, 0] if problem.dimension == 1 else positions,
@@ -351,7 +349,7 @@ def _field(velocity: tuple[Callable[..., np.ndarray], ...]) -> _Field:
 def _bin_edges(problem: Problem, bins: int | Sequence[int] | None) -> tuple[np.ndarray, ...]:
     """Edges of the histogram bins along every axis (default: the spec's grid)."""
     if bins is None:
-        counts = problem.grid_shape
+        counts = problem.discretization.shape
     else:
         counts = (bins,) * problem.dimension if isinstance(bins, (int, np.integer)) else tuple(np.atleast_1d(bins))
         if len(counts) != problem.dimension or not all(
@@ -456,16 +454,6 @@ def _rk4_sorted(y: np.ndarray, left: np.ndarray, velocity: _Field, dt: float,
         outside[:moving] |= ~_inside(y[:moving].T, domain)
         moving = np.count_nonzero(left[:moving] > 0)
     return y
-
-
-def _terminal_values(problem: Problem, state: np.ndarray, coordinates: list[np.ndarray],
-                     alive: np.ndarray) -> np.ndarray:
-    """``w_q(p)`` of every robot at its final state and position (0 for lost robots)."""
-    values = np.zeros(state.size)
-    for i, weight in enumerate(problem.model.weights):
-        mine = alive & (state == i)
-        values[mine] = weight(*(c[mine] for c in coordinates))
-    return values
 
 
 def _bin_index(coordinates: Sequence[np.ndarray], edges: tuple[np.ndarray, ...]) -> np.ndarray:

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from popocp.optimize.registry import METHODS
 from popocp.optimize.result import Result
 from popocp.optimize.solve import solve
 from popocp.spec.problem import Problem
@@ -73,7 +74,7 @@ class Comparison:
                 (f"J_fine ({d.fine_cells} cells)", f"{d.J_fine:.6f}", f"{i.J_fine:.6f}"),
                 ("iterations", str(d.iterations), str(i.iterations)),
                 ("wall time [s]", f"{d.wall_time_s:.1f}", f"{i.wall_time_s:.1f}"),
-                ("status", d.status, i.status), ("winning start", d.winner, i.winner)]
+                ("status", d.status, i.status), ("winning start", d.starts[d.winner].label, i.starts[i.winner].label)]
         for name in d.switching_times:
             rows.append((f"switches {name} [h]", _times(d.switching_times[name]), _times(i.switching_times[name])))
         lines = [f"| {a} | {b} | {c} |" for a, b, c in rows]
@@ -111,5 +112,5 @@ def _times(values: list[float]) -> str:
 
 
 def compare(problem: Problem, announce: Callable[[str], None] | None = None) -> Comparison:
-    """Solve by both methods with the same grid, starts and settings."""
-    return Comparison(solve(problem, "direct", announce=announce), solve(problem, "indirect", announce=announce))
+    """Solve by every registered method (direct and indirect) with the same grid, starts and settings."""
+    return Comparison(**{method: solve(problem, method, announce=announce) for method in METHODS})

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from popocp.optimize.solve import evaluate, reduced_problem, solve
+from popocp.optimize.solve import evaluate, solve
 from popocp.spec.problem import Problem
 
 DEFAULT_CELLS = (50, 100, 200, 400)
@@ -101,7 +101,7 @@ def convergence(
     finished = []
     for scheme in schemes:
         mine = [r for r in rows if r.scheme == scheme]
-        reference = [evaluate(reduced_problem(variants[(scheme, r.cells)]), reference_controls).J for r in mine]
+        reference = [evaluate(variants[(scheme, r.cells)], reference_controls).J for r in mine]
         orders = observed_order([r.J for r in mine])
         reference_orders = observed_order(reference)
         for row, ref, p, q in zip(mine, reference, orders, reference_orders):

@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from popocp.optimize.reduced import ReducedProblem
-from popocp.optimize.result import Result
+from popocp.optimize.result import Result, problem_and_controls
 from popocp.optimize.solve import reduced_problem
 from popocp.spec.problem import Problem
 from popocp.optimize.switching import switching_times
@@ -249,14 +249,9 @@ def check(
     -------
     CheckReport
     """
+    problem, controls = problem_and_controls(source, controls)
     if isinstance(source, Result):
-        problem, controls = source.problem, source.controls
         multipliers, multipliers_source = source.multipliers, source.multipliers_source
-    else:
-        problem = source
-        if controls is None:
-            raise ValueError("check(problem, controls): controls are required with a Problem")
-    controls = np.asarray(controls, dtype=float)
     coarse = reduced_problem(problem)
     base = reduced_problem(problem, cells=options.cells) if options.cells else coarse
     sampled = dataclasses.replace(base, steps=max(base.steps, options.substeps))
@@ -264,9 +259,9 @@ def check(
     states = sampled.forward(controls, substeps=True)
     costates = sampled.adjoint(controls, substeps=True)
     t = np.linspace(0.0, problem.horizon, problem.intervals * n + 1)
-    operators = sampled.discretization.operators[1]
-    # I_c(t_j) = ⟨π, G_c ρ⟩ = −p_jᵀ B_c ρ_j
-    switching = np.array([-np.einsum("ij,ij->i", costates, (b @ states.T).T) for b in operators])
+    # I_c(t_j) = ⟨π, G_c ρ⟩ = −p_jᵀ B_c ρ_j, with B_c = G_c ⊗ I (the same for every control value)
+    generator, columns = sampled.operators.at(controls[0]), np.ascontiguousarray(states.T)
+    switching = np.array([-np.einsum("ji,ij->j", costates, generator.mix(g, columns)) for g in generator.directions])
     boundaries_states = states[::n]
     boundaries_costates = costates[::n]
     average = -sampled.switching_integrals(controls, boundaries_states, boundaries_costates) / sampled.interval
@@ -275,7 +270,7 @@ def check(
         for i, control in enumerate(problem.controls)
     )
     hamiltonian = _hamiltonian(sampled, controls, states, costates)
-    J = sampled.terminal_value(boundaries_states)
+    J = sampled.objective.terminal_value(boundaries_states[-1])
     difference = None
     if multipliers is not None and multipliers_source == "ipopt":
         adjoint = coarse.adjoint(controls)[1:]
@@ -305,9 +300,9 @@ def _hamiltonian(reduced: ReducedProblem, controls: np.ndarray, states: np.ndarr
     n = reduced.steps
     values = []
     for k, u in enumerate(controls):
-        a = reduced.operator(u)
+        a = reduced.operators.at(u)
         block = slice(k * n, (k + 1) * n)
-        values.append(-np.einsum("ij,ij->i", costates[block], (a @ states[block].T).T))
+        values.append(-np.einsum("ij,ji->i", costates[block], a @ np.ascontiguousarray(states[block].T)))
     return np.concatenate(values)
 
 
@@ -315,7 +310,7 @@ def _check_control(control, values, average, samples, problem, options, n) -> Co
     width = control.upper - control.lower
     scale = max(float(np.max(np.abs(average))), 1e-300)
     tol = options.rtol * scale
-    regularised = average + 2 * problem.epsilon * values
+    regularised = average + problem.objective.control_cost.rate(values)
     at_lower = values <= control.lower + options.bound_tol * width
     at_upper = values >= control.upper - options.bound_tol * width
     classes = []

@@ -12,6 +12,7 @@ compares it with scipy's ``@``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -41,6 +42,16 @@ class CSR:
     def to_scipy(self) -> sp.csr_matrix:
         """A scipy copy, for callers that need the full sparse API."""
         return sp.csr_matrix((self.data.copy(), self.indices, self.indptr), shape=self.shape)
+
+    def to_casadi(self) -> Any:
+        """A CasADi ``DM`` with the same sparsity (explicit zeros dropped)."""
+        import casadi as ca
+
+        csc = self.to_scipy().tocsc()
+        csc.eliminate_zeros()
+        csc.sort_indices()
+        sparsity = ca.Sparsity(csc.shape[0], csc.shape[1], csc.indptr.tolist(), csc.indices.tolist())
+        return ca.DM(sparsity, csc.data.tolist())
 
     def __matmul__(self, x: np.ndarray) -> np.ndarray:
         return self.multiply_add(x, np.zeros((self.shape[0], *np.shape(x)[1:])))

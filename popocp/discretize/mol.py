@@ -1,12 +1,14 @@
 """Method of lines: eq. (1) on a finite-volume grid as the linear ODE system
 
-    dρ/dt = (A_0 + Σ_c u_c B_c) ρ,
+    dρ/dt = A(u) ρ,    A(u) = T + F_u(u) ⊗ I,
 
 with ρ the stacked cell averages of all states (state-major: ``ρ[i*M + j]``
-is state ``i`` in cell ``j``). ``A_0`` holds the transport of every state
-(:mod:`popocp.discretize.schemes`) and the constant-rate jumps; ``B_c`` is
-the jump pattern of control ``c`` (eq. (2)) acting cell by cell. The system
-is linear in ρ and affine in u, which every solver in the package exploits.
+is state ``i`` in cell ``j``). ``T`` holds the transport of every state
+(:mod:`popocp.discretize.schemes`), block-diagonal and fixed; the switching
+matrix ``F_u(u) = F_0 + Σ_c u_c G_c`` of eq. (2) acts cell by cell. The
+system is linear in ρ and affine in u, which every solver in the package
+exploits; :mod:`popocp.discretize.operators` applies A(u) and its RK4
+polynomial.
 
 In the plane the transport is assembled dimension by dimension: every row
 of cells along x is a one-dimensional transport with the x-velocity at its
@@ -24,7 +26,6 @@ import math
 from dataclasses import dataclass
 from functools import cached_property
 
-import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
@@ -46,15 +47,6 @@ class Discretization:
     model: PopulationModel
     grid: Grid | PlaneGrid
     scheme_name: str
-
-    @cached_property
-    def operators(self) -> tuple[sp.csr_matrix, tuple[sp.csr_matrix, ...]]:
-        """``(A_0, (B_c, ...))`` as sparse matrices of size N*M."""
-        identity = sp.identity(self.grid.size, format="csr")
-        constant, per_control = self.model.switching_matrices()
-        a0 = self.transport + sp.kron(constant, identity, format="csr")
-        controls = tuple(sp.kron(g, identity, format="csr") for g in per_control)
-        return a0.tocsr(), controls
 
     @cached_property
     def transport(self) -> sp.csr_matrix:
@@ -116,11 +108,6 @@ class Discretization:
         return np.concatenate([self.grid.cell_averages(f) for f in self.model.initial_densities])
 
     @cached_property
-    def terminal_weights(self) -> np.ndarray:
-        """``omega`` with ``J = omega @ ρ(T)`` (eqs. (3), (10))."""
-        return np.concatenate([self.grid.functional_weights(f) for f in self.model.weights])
-
-    @cached_property
     def max_speeds(self) -> np.ndarray:
         """``(N, D)``: the largest |velocity component| of each state on the faces normal to each axis."""
         return np.array([[float(max(np.max(np.abs(left)), np.max(np.abs(right)))) for left, right in
@@ -138,33 +125,3 @@ class Discretization:
     def mass(self, rho: np.ndarray) -> np.ndarray:
         """Total mass ``Σ ρ |cell|`` over the last axis of stacked states."""
         return np.sum(rho, axis=-1) * self.grid.cell_volume
-
-    def casadi_rk4(self, interval: float, steps: int) -> ca.Function:
-        """CasADi SX function ``Φ(ρ, u)``: ``steps`` RK4 steps across one interval."""
-        rho0 = ca.SX.sym("rho", self.size)
-        u = ca.SX.sym("u", self.model.n_controls)
-        h = interval / steps
-        rho = rho0
-        for _ in range(steps):
-            k1 = self._apply(rho, u)
-            k2 = self._apply(rho + 0.5 * h * k1, u)
-            k3 = self._apply(rho + 0.5 * h * k2, u)
-            k4 = self._apply(rho + h * k3, u)
-            rho = rho + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-        return ca.Function("Phi", [rho0, u], [rho], ["rho", "u"], ["rho_next"])
-
-    def _apply(self, rho: ca.SX, u: ca.SX) -> ca.SX:
-        a0, controls = self.operators
-        out = ca.mtimes(_to_casadi(a0), rho)
-        for c, matrix in enumerate(controls):
-            if matrix.nnz:
-                out += u[c] * ca.mtimes(_to_casadi(matrix), rho)
-        return out
-
-
-def _to_casadi(matrix: sp.spmatrix) -> ca.DM:
-    csc = sp.csc_matrix(matrix)
-    csc.eliminate_zeros()
-    csc.sort_indices()
-    sparsity = ca.Sparsity(csc.shape[0], csc.shape[1], csc.indptr.tolist(), csc.indices.tolist())
-    return ca.DM(sparsity, csc.data.tolist())

@@ -15,16 +15,34 @@ each ``h/j`` once.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import numpy as np
-import scipy.sparse as sp
 
-from popocp.discretize.mol import Discretization
 from popocp.discretize.kernels import CSR
+from popocp.discretize.mol import Discretization
+from popocp.model import PopulationModel
 
 #: The Horner divisors of the RK4 polynomial, in the order they are applied.
 HORNER = (4.0, 3.0, 2.0, 1.0)
+
+Vector = TypeVar("Vector")
+
+
+def rk4_horner(x: Vector, stage: Callable[[int, Vector, Vector], Vector]) -> Vector:
+    """One classical RK4 step of a linear system, ``T(hA) x``, in Horner form.
+
+    ``stage(j, y, x)`` must return ``x + (h / HORNER[j]) A y``; applied for
+    j = 0 … 3 from ``y = x`` it gives ``x + hA x + (hA)² x/2 + (hA)³ x/6 + (hA)⁴ x/24``.
+    The numpy sweeps (:meth:`Generator.rk4`) and the CasADi interval map
+    (:func:`casadi_interval_map`) both step through this function.
+    """
+    y = x
+    for j in range(len(HORNER)):
+        y = stage(j, y, x)
+    return y
 
 
 @dataclass(frozen=True)
@@ -42,6 +60,7 @@ class Generator:
 
     @property
     def n_states(self) -> int:
+        """Number of discrete states N."""
         return self.switching.shape[0]
 
     def mix(self, matrix: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -60,14 +79,14 @@ class Generator:
         mixed = np.einsum("cab,bmk->camk", self.directions, x.reshape(self.n_states, -1, columns))
         return mixed.reshape(n_controls, -1, columns)
 
+    def _stage(self, j: int, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+        out = self.mix((self.h / HORNER[j]) * self.switching, y)
+        out += x
+        return self.scaled_transport[j].multiply_add(y, out)
+
     def rk4(self, x: np.ndarray) -> np.ndarray:
-        """One RK4 step ``T(hA) x`` (Horner form)."""
-        y = x
-        for j, transport in zip(HORNER, self.scaled_transport):
-            out = self.mix((self.h / j) * self.switching, y)
-            out += x
-            y = transport.multiply_add(y, out)
-        return y
+        """One RK4 step ``T(hA) x`` (:func:`rk4_horner`, the transport pre-scaled by ``h/j``)."""
+        return rk4_horner(x, self._stage)
 
 
 @dataclass(frozen=True)
@@ -78,12 +97,17 @@ class GeneratorFamily:
     transport_transpose: CSR
     scaled: tuple[CSR, ...]
     scaled_transpose: tuple[CSR, ...]
-    constant: np.ndarray  # F_0
-    per_control: np.ndarray  # (C, N, N): G_c
+    model: PopulationModel
     h: float
 
     @property
+    def per_control(self) -> np.ndarray:
+        """``(C, N, N)``: the switching pattern ``G_c`` of every control (eq. (2))."""
+        return self.model.switching_matrices[1]
+
+    @property
     def n_controls(self) -> int:
+        """Number of controls C."""
         return self.per_control.shape[0]
 
     @classmethod
@@ -91,24 +115,40 @@ class GeneratorFamily:
         """From a discretisation's transport and its model's switching matrices (eq. (2))."""
         transport = CSR.of(discretization.transport)
         transpose = CSR.of(discretization.transport.T)
-        constant, per_control = discretization.model.switching_matrices()
         return cls(transport, transpose, tuple(transport.scaled(h / j) for j in HORNER),
-                   tuple(transpose.scaled(h / j) for j in HORNER), constant, per_control, h)
-
-    def switching(self, u: np.ndarray) -> np.ndarray:
-        """``F_u(u)`` (N, N) of eq. (2)."""
-        return self.constant + np.tensordot(np.asarray(u, dtype=float), self.per_control, axes=1)
+                   tuple(transpose.scaled(h / j) for j in HORNER), discretization.model, h)
 
     def at(self, u: np.ndarray, transpose: bool = False) -> Generator:
         """``A(u)`` (or ``A(u)ᵀ``) for one control value ``u`` (C,)."""
+        switching = self.model.switching_matrix(u)
         if transpose:
-            return Generator(self.transport_transpose, self.scaled_transpose, self.switching(u).T,
+            return Generator(self.transport_transpose, self.scaled_transpose, switching.T,
                              self.per_control.transpose(0, 2, 1), self.h)
-        return Generator(self.transport, self.scaled, self.switching(u), self.per_control, self.h)
+        return Generator(self.transport, self.scaled, switching, self.per_control, self.h)
 
-    def matrix(self, u: np.ndarray, transpose: bool = False) -> sp.csr_matrix:
-        """``A(u)`` (or its transpose) as a scipy sparse matrix."""
-        cells = self.transport.shape[0] // self.constant.shape[0]
-        switching = self.switching(u).T if transpose else self.switching(u)
-        transport = (self.transport_transpose if transpose else self.transport).to_scipy()
-        return (transport + sp.kron(switching, sp.identity(cells), format="csr")).tocsr()
+
+def casadi_interval_map(family: GeneratorFamily, steps: int) -> Any:
+    """CasADi SX function ``Φ(ρ, u)``: ``steps`` RK4 steps (:func:`rk4_horner`) across one control interval."""
+    import casadi as ca
+
+    transport = family.transport.to_casadi()
+    constant, per_control = family.model.switching_matrices
+    n_states = constant.shape[0]
+    size = transport.size1()
+    rho0 = ca.SX.sym("rho", size)
+    u = ca.SX.sym("u", family.n_controls)
+    switching = ca.DM(constant) + sum((u[c] * ca.DM(g) for c, g in enumerate(per_control) if np.any(g)),
+                                      ca.SX.zeros(n_states, n_states))
+    cells = size // n_states
+
+    def apply(y: Any) -> Any:  # A(u) y = T y + (F_u(u) ⊗ I) y
+        blocks = ca.reshape(y, cells, n_states)  # column i: state i (CasADi reshapes column-major)
+        return ca.mtimes(transport, y) + ca.vec(ca.mtimes(blocks, switching.T))
+
+    def stage(j: int, y: Any, x: Any) -> Any:
+        return x + (family.h / HORNER[j]) * apply(y)
+
+    rho = rho0
+    for _ in range(steps):
+        rho = rk4_horner(rho, stage)
+    return ca.Function("Phi", [rho0, u], [rho], ["rho", "u"], ["rho_next"])

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from popocp.optimize.reduced import ReducedProblem
+from popocp.optimize.reduced import Point, ReducedProblem
 from popocp.optimize.solution import Solution
 
 ARMIJO = 1e-4
@@ -85,12 +85,12 @@ def projected_ncg(
     width = np.max(upper - lower)
     restart = options.restart or guess.size
 
-    def evaluate(u: np.ndarray) -> tuple[float, float, np.ndarray]:
-        J, value, gradient = reduced.value_and_gradient(u)
+    def evaluate(point: Point) -> tuple[float, float, np.ndarray]:
+        J, value, gradient = point.value_and_gradient()
         return J, value, gradient / reduced.interval
 
     u = np.clip(guess, lower, upper)
-    J, value, g = evaluate(u)
+    J, value, g = evaluate(reduced.at(u))
     history = [(J, value)]
     direction = _free(u, g, lower, upper)
     previous_g = None
@@ -155,7 +155,8 @@ def _line_search(reduced, evaluate, u, value, g, direction, lower, upper, step):
         if ascent <= 0:
             step *= 0.5
             continue
-        if reduced.objective(trial) >= value + ARMIJO * ascent:  # one forward sweep per trial
-            return step, trial, evaluate(trial)  # the adjoint only for the accepted step (reuses the sweep)
+        point = reduced.at(trial)
+        if point.J_eps >= value + ARMIJO * ascent:  # one forward sweep per trial
+            return step, trial, evaluate(point)  # the adjoint only for the accepted step
         step *= 0.5
     return None

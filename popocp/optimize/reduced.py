@@ -5,13 +5,13 @@ RK4 steps per interval, the discretised dynamics of eq. (1) are
 
     ρ_{k+1} = P(u_k) ρ_k,        P(u) = T(h A(u))^n,   T(Z) = I + Z + Z²/2 + Z³/6 + Z⁴/24,
 
-with ``A(u) = A_0 + Σ_c u_c B_c`` (:mod:`popocp.discretize.mol`). The cost to
-maximise is the discretised eq. (15),
+with ``A(u) = T + F_u(u) ⊗ I = A_0 + Σ_c u_c B_c`` (:mod:`popocp.discretize.operators`). The cost
+to maximise is the discretised eq. (15), a :class:`~popocp.optimize.objective.DiscreteObjective`:
 
-    J^ε(u) = ωᵀ ρ_K − ε ΔT Σ_k Σ_c u_{k,c}².
+    J^ε(u) = Φ(ρ_K) − ε ΔT Σ_k Σ_c u_{k,c}²,     Φ(ρ) = ωᵀ ρ for the paper's eq. (3).
 
 The *discrete adjoint* (eq. (6) discretised consistently with the stepper)
-runs backwards from ``p_K = ω`` (eq. (6) writes π(T) = −w; here ``p = −π``):
+runs backwards from ``p_K = ∂Φ/∂ρ_K`` (= ω; eq. (6) writes π(T) = −w; here ``p = −π``):
 
     p_k = P(u_k)ᵀ p_{k+1},
 
@@ -21,21 +21,28 @@ the interval, with the sign convention ``I_c = −(1/ΔT) p_{k+1}ᵀ ∂_c P ρ_
 
 The exact Hessian follows from forward sensitivities ``S_l = ∂ρ_l/∂u``:
 for ``k < l``, ``∂²J/∂u_{l,d}∂u_{k,c} = (∂_d P(u_l)ᵀ p_{l+1})ᵀ S_l e_{k,c}``, and the
-diagonal blocks are ``p_{l+1}ᵀ ∂_c∂_d P(u_l) ρ_l``. Every derivative is exact to
-round-off for the discretised problem; none is a finite difference.
+diagonal blocks are ``p_{l+1}ᵀ ∂_c∂_d P(u_l) ρ_l``; a terminal term that is not linear in
+ρ adds ``S_Kᵀ (∂²Φ/∂ρ²) S_K``. Every derivative is exact to round-off for the discretised
+problem; none is a finite difference.
+
+The sweeps of one control are shared: :meth:`ReducedProblem.at` gives a :class:`Point`
+that runs the forward sweep when first needed and the adjoint sweep only when a
+derivative is asked for, and :class:`LastPoint` keeps the most recent Point, so that
+the objective, gradient and Hessian of one Ipopt iterate cost one forward and one
+adjoint sweep.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
-import scipy.sparse as sp
 
 from popocp.discretize.mol import Discretization
 from popocp.discretize.operators import HORNER, Generator, GeneratorFamily
+from popocp.optimize.objective import DiscreteObjective
 
 
 @dataclass(frozen=True)
@@ -50,38 +57,17 @@ class ReducedProblem:
         Number K of control intervals.
     horizon
         Final time T.
-    epsilon
-        Regularisation weight ε of eq. (15).
+    objective
+        The objective on the same grid (terminal terms and control cost).
     steps
         RK4 steps per control interval.
-
-    Notes
-    -----
-    The states and costates of the most recent control are kept, so that the
-    objective, gradient and Hessian of one Ipopt iterate share one forward
-    and one adjoint sweep.
     """
 
     discretization: Discretization
     intervals: int
     horizon: float
-    epsilon: float
+    objective: DiscreteObjective
     steps: int
-    _last: dict = field(default_factory=dict, init=False, compare=False, repr=False)
-
-    def operator(self, u: np.ndarray, transpose: bool = False) -> sp.csr_matrix:
-        """``A(u) = A_0 + Σ_c u_c B_c`` (or its transpose) for one control value ``u`` (C,)."""
-        return self._operators.matrix(u, transpose)
-
-    def _sweeps(self, controls: np.ndarray, adjoint: bool) -> tuple[np.ndarray, np.ndarray | None]:
-        """States (and costates) at the interval boundaries for ``controls``, reusing the last ones."""
-        key = controls.tobytes()
-        if self._last.get("key") != key:
-            self._last.clear()
-            self._last.update(key=key, states=self.forward(controls))
-        if adjoint and "costates" not in self._last:
-            self._last["costates"] = self.adjoint(controls)
-        return self._last["states"], self._last.get("costates")
 
     @property
     def interval(self) -> float:
@@ -94,8 +80,13 @@ class ReducedProblem:
         return self.interval / self.steps
 
     @cached_property
-    def _operators(self) -> GeneratorFamily:
+    def operators(self) -> GeneratorFamily:
+        """The generator ``A(u)`` of the RK4 step ``h``."""
         return GeneratorFamily.build(self.discretization, self.h)
+
+    def at(self, controls: np.ndarray) -> Point:
+        """The problem at one control: its sweeps run once, when first needed."""
+        return Point(self, self._check(controls))
 
     # ------------------------------------------------------------------ sweeps
     def forward(self, controls: np.ndarray, substeps: bool = False) -> np.ndarray:
@@ -106,7 +97,7 @@ class ReducedProblem:
         out[0] = rho
         row = 1
         for u in controls:
-            a = self._operators.at(u)
+            a = self.operators.at(u)
             for _ in range(self.steps):
                 rho = a.rk4(rho)
                 if substeps:
@@ -117,15 +108,21 @@ class ReducedProblem:
                 row += 1
         return out
 
-    def adjoint(self, controls: np.ndarray, substeps: bool = False) -> np.ndarray:
-        """Discrete adjoint ``p`` (``p = −π``) at the interval boundaries, or at every RK4 step."""
+    def adjoint(self, controls: np.ndarray, substeps: bool = False, final: np.ndarray | None = None) -> np.ndarray:
+        """Discrete adjoint ``p`` (``p = −π``) at the interval boundaries, or at every RK4 step.
+
+        ``final`` is ``ρ_K`` (from :meth:`forward` when not given): the adjoint starts from
+        ``p_K = ∂Φ/∂ρ_K``, which for a linear terminal term does not depend on it.
+        """
         controls = self._check(controls)
-        p = self.discretization.terminal_weights
+        if final is None and not self.objective.terminal_is_linear:
+            final = self.forward(controls)[-1]
+        p = self.objective.terminal_gradient(final)
         out = np.empty((self.intervals * (self.steps if substeps else 1) + 1, p.size))
         out[-1] = p
         row = out.shape[0] - 2
         for k in range(self.intervals - 1, -1, -1):
-            at = self._operators.at(controls[k], transpose=True)
+            at = self.operators.at(controls[k], transpose=True)
             for _ in range(self.steps):
                 p = at.rk4(p)
                 if substeps:
@@ -136,28 +133,15 @@ class ReducedProblem:
                 row -= 1
         return out
 
-    def terminal_value(self, states: np.ndarray) -> float:
-        """J of eq. (3): ``ωᵀ ρ_K``."""
-        return float(self.discretization.terminal_weights @ states[-1])
-
-    def penalty(self, controls: np.ndarray) -> float:
-        """``ε ∫ Σ u² dt`` of eq. (15)."""
-        return float(self.epsilon * self.interval * np.sum(np.square(controls)))
-
-    def objective(self, controls: np.ndarray) -> float:
-        """``J^ε(u)`` of eq. (15) (to be maximised)."""
-        controls = self._check(controls)
-        return self.terminal_value(self._sweeps(controls, adjoint=False)[0]) - self.penalty(controls)
-
     def switching_integrals(self, controls: np.ndarray, states: np.ndarray, costates: np.ndarray) -> np.ndarray:
-        """``p_{k+1}ᵀ ∂_c P(u_k) ρ_k`` for all k, c: the gradient of J without the ε term.
+        """``p_{k+1}ᵀ ∂_c P(u_k) ρ_k`` for all k, c: the gradient of J without the control cost.
 
         Returns
         -------
         numpy.ndarray
             ``(K, C)``; equal to ``−ΔT × I_c`` on interval k in the notation of eq. (14).
         """
-        operators = self._operators
+        operators = self.operators
         n_states = self.discretization.model.n_states
         out = np.empty((self.intervals, operators.n_controls))
         for k, u in enumerate(controls):
@@ -168,49 +152,21 @@ class ReducedProblem:
             out[k] = np.tensordot(operators.per_control, inner, axes=([1, 2], [0, 1]))  # B_c = G_c ⊗ I
         return out
 
+    def objective_value(self, controls: np.ndarray) -> float:
+        """``J^ε(u)`` of eq. (15) (to be maximised); one forward sweep."""
+        return self.at(controls).J_eps
+
     def value_and_gradient(self, controls: np.ndarray) -> tuple[float, float, np.ndarray]:
         """``(J, J^ε, ∂J^ε/∂u)`` with the gradient ``(K, C)`` by the discrete adjoint."""
-        controls = self._check(controls)
-        states, costates = self._sweeps(controls, adjoint=True)
-        gradient = self.switching_integrals(controls, states, costates) - 2 * self.epsilon * self.interval * controls
-        J = self.terminal_value(states)
-        return J, J - self.penalty(controls), gradient
+        return self.at(controls).value_and_gradient()
 
     def gradient(self, controls: np.ndarray) -> np.ndarray:
         """``∂J^ε/∂u``, shape ``(K, C)``, by the discrete adjoint."""
-        return self.value_and_gradient(controls)[2]
+        return self.at(controls).gradient
 
     def hessian(self, controls: np.ndarray) -> np.ndarray:
         """Exact ``∂²J^ε/∂u²``, shape ``(K*C, K*C)`` with index ``k*C + c``."""
-        controls = self._check(controls)
-        operators = self._operators
-        n_controls = operators.n_controls
-        size = self.intervals * n_controls
-        states, costates = self._sweeps(controls, adjoint=True)
-        hessian = np.zeros((size, size))
-        sensitivities = np.zeros((states.shape[1], size))  # column (k, c): ∂ρ_l/∂u_{k,c}
-        rows, cols = np.triu_indices(n_controls)
-        for l, u in enumerate(controls):
-            a = operators.at(u)
-            done = l * n_controls
-            block = slice(done, done + n_controls)
-            _, firsts, seconds = _rk4_derivatives(a, states[l], self.steps, second=True)
-            diagonal = np.zeros((n_controls, n_controls))
-            diagonal[rows, cols] = costates[l + 1] @ seconds
-            diagonal[cols, rows] = diagonal[rows, cols]
-            hessian[block, block] = diagonal
-            if done:
-                _, q, _ = _rk4_derivatives(operators.at(u, transpose=True), costates[l + 1], self.steps)
-                cross = sensitivities[:, :done].T @ q  # (done, C)
-                hessian[:done, block] = cross
-                hessian[block, :done] = cross.T
-                previous = np.ascontiguousarray(sensitivities[:, :done])
-                for _ in range(self.steps):
-                    previous = a.rk4(previous)
-                sensitivities[:, :done] = previous
-            sensitivities[:, block] = firsts
-        hessian[np.diag_indices(size)] -= 2 * self.epsilon * self.interval
-        return hessian
+        return self.at(controls).hessian()
 
     def _check(self, controls: np.ndarray) -> np.ndarray:
         controls = np.asarray(controls, dtype=float)
@@ -218,6 +174,99 @@ class ReducedProblem:
         if controls.shape != expected:
             raise ValueError(f"controls have shape {controls.shape}, expected {expected}")
         return controls
+
+
+@dataclass(frozen=True)
+class Point:
+    """The reduced problem at one control ``u``: states, costates, J, J^ε and derivatives, each computed once."""
+
+    problem: ReducedProblem
+    controls: np.ndarray
+
+    @cached_property
+    def states(self) -> np.ndarray:
+        """``ρ_k`` at the interval boundaries, ``(K + 1, N*M)``: the forward sweep."""
+        return self.problem.forward(self.controls)
+
+    @cached_property
+    def costates(self) -> np.ndarray:
+        """``p_k`` at the interval boundaries, ``(K + 1, N*M)``: the adjoint sweep."""
+        return self.problem.adjoint(self.controls, final=self.states[-1])
+
+    @cached_property
+    def J(self) -> float:
+        """J of eq. (3): the terminal terms at ``ρ_K``."""
+        return self.problem.objective.terminal_value(self.states[-1])
+
+    @cached_property
+    def J_eps(self) -> float:
+        """``J^ε`` of eq. (15)."""
+        return self.J - self.problem.objective.penalty(self.controls)
+
+    @cached_property
+    def gradient(self) -> np.ndarray:
+        """``∂J^ε/∂u`` ``(K, C)`` by the discrete adjoint."""
+        problem = self.problem
+        return (problem.switching_integrals(self.controls, self.states, self.costates)
+                - problem.objective.control_gradient(self.controls))
+
+    def value_and_gradient(self) -> tuple[float, float, np.ndarray]:
+        """``(J, J^ε, ∂J^ε/∂u)``."""
+        return self.J, self.J_eps, self.gradient
+
+    def hessian(self) -> np.ndarray:
+        """Exact ``∂²J^ε/∂u²``, shape ``(K*C, K*C)`` with index ``k*C + c``."""
+        problem, controls = self.problem, self.controls
+        operators = problem.operators
+        n_controls = operators.n_controls
+        size = problem.intervals * n_controls
+        states, costates = self.states, self.costates
+        hessian = np.zeros((size, size))
+        sensitivities = np.zeros((states.shape[1], size))  # column (k, c): ∂ρ_l/∂u_{k,c}
+        rows, cols = np.triu_indices(n_controls)
+        for l, u in enumerate(controls):
+            a = operators.at(u)
+            done = l * n_controls
+            block = slice(done, done + n_controls)
+            _, firsts, seconds = _rk4_derivatives(a, states[l], problem.steps, second=True)
+            diagonal = np.zeros((n_controls, n_controls))
+            diagonal[rows, cols] = costates[l + 1] @ seconds
+            diagonal[cols, rows] = diagonal[rows, cols]
+            hessian[block, block] = diagonal
+            if done:
+                _, q, _ = _rk4_derivatives(operators.at(u, transpose=True), costates[l + 1], problem.steps)
+                cross = sensitivities[:, :done].T @ q  # (done, C)
+                hessian[:done, block] = cross
+                hessian[block, :done] = cross.T
+                previous = np.ascontiguousarray(sensitivities[:, :done])
+                for _ in range(problem.steps):
+                    previous = a.rk4(previous)
+                sensitivities[:, :done] = previous
+            sensitivities[:, block] = firsts
+        curvature = problem.objective.terminal_curvature(states[-1], sensitivities)  # sensitivities: ∂ρ_K/∂u
+        if curvature is not None:
+            hessian += sensitivities.T @ curvature
+        hessian[np.diag_indices(size)] -= problem.objective.control_hessian_diagonal()
+        return hessian
+
+
+class LastPoint:
+    """The :class:`Point` of the most recent control, reused while the control stays the same.
+
+    Ipopt asks for the objective, the gradient and the Hessian of one iterate
+    in separate callbacks; with this they share one forward and one adjoint sweep.
+    """
+
+    def __init__(self, problem: ReducedProblem):
+        self.problem = problem
+        self._point: Point | None = None
+
+    def __call__(self, controls: np.ndarray) -> Point:
+        """The Point at ``controls``: the previous one if the control is bit-for-bit the same."""
+        controls = np.asarray(controls, dtype=float)
+        if self._point is None or self._point.controls.tobytes() != controls.tobytes():
+            self._point = self.problem.at(controls)
+        return self._point
 
 
 def _chain(a: Generator, x: np.ndarray, steps: int) -> list[np.ndarray]:

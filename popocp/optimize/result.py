@@ -12,7 +12,8 @@ import yaml
 from popocp._version import __version__
 from popocp.io import write_atomic, write_controls_csv, write_json, write_npz
 from popocp.spec.problem import Problem
-from popocp.optimize.switching import switching_times
+from popocp.optimize.solution import Solution
+from popocp.optimize.switching import schedule_switching_times
 
 #: Snapshot times as fractions of T: 0.6, 1.2, 1.8, 2.4 and 3 h for the paper (Figs. 4-5).
 SNAPSHOT_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
@@ -24,14 +25,52 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
 
+def problem_and_controls(source: Result | Problem, controls: np.ndarray | None) -> tuple[Problem, np.ndarray]:
+    """``(problem, controls)`` of a Result, or of a Problem with the ``controls`` given for it.
+
+    Raises
+    ------
+    ValueError
+        A Problem without controls, or controls of the wrong shape.
+    """
+    if isinstance(source, Result):
+        return source.problem, source.controls
+    if controls is None:
+        raise ValueError("controls are required with a Problem (or pass a Result)")
+    controls = np.asarray(controls, dtype=float)
+    expected = (source.intervals, len(source.controls))
+    if controls.shape != expected:
+        raise ValueError(f"controls have shape {controls.shape}, the problem needs {expected}")
+    return source, controls
+
+
 @dataclass(frozen=True)
 class Start:
-    """One start of a multi-start solve."""
+    """One start of a multi-start solve, with its own Solution.
+
+    Attributes
+    ----------
+    label
+        Where the start came from (``spec guess``, ``random 1 (seed 0)``, ``best shifted by +3 intervals``, ...).
+    J, J_eps
+        Eq. (3) and eq. (15) of its optimum on the solve grid.
+    solution
+        The solver's outcome: controls, status, iterations, cost history and the presolve run.
+    """
 
     label: str
+    J: float
     J_eps: float
-    status: str
-    iterations: int
+    solution: Solution
+
+    def summary(self) -> dict[str, Any]:
+        """One entry of ``summary.json``'s ``starts``."""
+        presolve = self.solution.presolve
+        return {"label": self.label, "J": self.J, "J_eps": self.J_eps, "status": self.solution.status,
+                "success": self.solution.success, "iterations": self.solution.iterations,
+                "presolve": None if presolve is None else {
+                    "iterations": presolve.iterations, "status": presolve.status,
+                    "J_eps": float(presolve.cost_history[-1, 1])}}
 
 
 @dataclass(frozen=True)
@@ -56,8 +95,10 @@ class Result:
     multipliers
         ``(K, N*M)`` multipliers of the dynamics constraints (see
         popocp.optimize.solution.Solution for the convention).
-    cost_history
-        ``(iterations + 1, 2)`` columns J and J^ε per iteration (indirect method), or None.
+    starts
+        Every start, in the order they ran, each with its own :class:`~popocp.Solution`.
+    winner
+        Index into ``starts`` of the best start (the largest J^ε), whose controls these are.
     """
 
     problem: Problem
@@ -74,7 +115,6 @@ class Result:
     J_eps: float
     J_fine: float
     fine_cells: int
-    iterations: int
     wall_time_s: float
     mass_out: float
     min_density: float
@@ -82,22 +122,31 @@ class Result:
     multipliers: np.ndarray = field(repr=False)
     multipliers_source: str = ""
     starts: tuple[Start, ...] = ()
-    winner: str = ""
-    cost_history: np.ndarray | None = field(default=None, repr=False)
+    winner: int = 0
     y: np.ndarray | None = None
+
+    @property
+    def iterations(self) -> int:
+        """Iterations of the winning start's solver (NCG iterations of a presolve not included).
+
+        ``sum(s.solution.iterations for s in result.starts)`` counts every start.
+        """
+        return self.starts[self.winner].solution.iterations
+
+    @property
+    def cost_history(self) -> np.ndarray | None:
+        """``(iterations + 1, 2)``: J and J^ε of the winning start per iteration (indirect method), else None."""
+        return self.starts[self.winner].solution.cost_history
 
     def density(self, state: str | int, index: int) -> np.ndarray:
         """Density of one state at ``t[index]``: ``(M,)`` on an interval, ``(nx, ny)`` in the plane."""
         i = self.problem.state_names.index(state) if isinstance(state, str) else state
-        return self.rho[i, index].reshape(self.problem.grid_shape)
+        return self.rho[i, index].reshape(self.problem.discretization.shape)
 
     @property
     def switching_times(self) -> dict[str, list[float]]:
         """Control name → switching times in hours (see :func:`popocp.optimize.switching.switching_times`)."""
-        return {
-            c.name: switching_times(self.controls[:, i], c.lower, c.upper, self.problem.interval)
-            for i, c in enumerate(self.problem.controls)
-        }
+        return schedule_switching_times(self.problem, self.controls)
 
     def summary(self) -> dict[str, Any]:
         """The content of ``summary.json``."""
@@ -112,15 +161,16 @@ class Result:
             "iterations": self.iterations,
             "wall_time_s": self.wall_time_s,
             "switching_times": self.switching_times,
-            "grid": {"cells": self.problem.cells, "shape": list(self.problem.grid_shape), "scheme": self.problem.scheme,
+            "grid": {"cells": self.problem.discretization.cells, "shape": list(self.problem.discretization.shape),
+                     "scheme": self.problem.discretization.scheme,
                      "fine_cells": self.fine_cells, "rk4_steps_per_interval": self.steps_per_interval},
             "method": self.method,
             "transcription": self.transcription,
             "mass_out": self.mass_out,
             "min_density": self.min_density,
             "multipliers_source": self.multipliers_source,
-            "starts": [s.__dict__ for s in self.starts],
-            "winning_start": self.winner,
+            "starts": [s.summary() for s in self.starts],
+            "winning_start": self.starts[self.winner].label,
             "spec": self.problem.source,
             "spec_sha256": self.problem.sha256,
             "popocp_version": __version__,
@@ -135,7 +185,7 @@ class Result:
                      + yaml.safe_dump(spec, sort_keys=False, allow_unicode=True))
         write_controls_csv(directory / "controls.csv", self.problem.control_names, self.problem.horizon, self.controls)
         arrays = {"x": self.x, "t": self.t, "rho": self.rho, "states": np.array(self.problem.state_names),
-                  "shape": np.array(self.problem.grid_shape), "multipliers": self.multipliers}
+                  "shape": np.array(self.problem.discretization.shape), "multipliers": self.multipliers}
         if self.y is not None:
             arrays["y"] = self.y
         if self.cost_history is not None:
@@ -155,6 +205,18 @@ class Result:
         from popocp.plotting import figures as plots
 
         return plots.overview(self)
+
+    def plot_controls(self) -> Figure:
+        """The controls against time, one panel per control (the paper's Fig. 3)."""
+        from popocp.plotting import figures as plots
+
+        return plots.plot_controls(self)
+
+    def plot_density(self) -> Figure:
+        """Density snapshots of every state with mass, with the terminal weights (the paper's Figs. 4-5)."""
+        from popocp.plotting import figures as plots
+
+        return plots.plot_density(self)
 
     def animate(self, interval_ms: int = 80, states: Sequence[str | int] | None = None) -> FuncAnimation:
         """Animate the densities over the interval-boundary times ``t``.

@@ -27,8 +27,15 @@ class Solution:
         discrete form (cell values times dx).
     multipliers_source
         ``"ipopt"`` or ``"discrete adjoint"`` (constraints eliminated).
+    stats
+        The solver's own statistics (scalars of ``nlpsol.stats()``; empty for the NCG).
     cost_history
-        ``(iterations + 1, 2)``: J and J^ε after every iteration (indirect method), else None.
+        ``(iterations + 1, 2)``: J and J^ε at the guess and after every iteration (indirect method), else None.
+    wall_time_s
+        Wall time of this run (of the NLP solver alone when there was a presolve).
+    presolve
+        The NCG run that improved the start before the NLP solver took over
+        (``transcription.presolve``), or None.
     """
 
     controls: np.ndarray
@@ -39,3 +46,5 @@ class Solution:
     multipliers_source: str
     stats: Mapping[str, Any] = field(default_factory=dict)
     cost_history: np.ndarray | None = None
+    wall_time_s: float = 0.0
+    presolve: Solution | None = None

@@ -1,4 +1,4 @@
-"""``solve``: discretise, transcribe, run Ipopt from one or several starts, and evaluate the winner."""
+"""``solve``: discretise, transcribe, solve from one or several starts, and evaluate the winner."""
 
 from __future__ import annotations
 
@@ -6,64 +6,99 @@ import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from popocp.optimize.direct import TRANSCRIPTIONS
 from popocp.errors import SpecError
+from popocp.optimize import registry
+from popocp.optimize.direct.base import Transcription
 from popocp.optimize.indirect import NCGOptions, projected_ncg
 from popocp.optimize.reduced import ReducedProblem
 from popocp.optimize.result import Result, Start
 from popocp.optimize.solution import Solution
+from popocp.optimize.switching import schedule_switching_times
 from popocp.spec.problem import Problem
-
-METHODS = ("direct", "indirect")
-"""``direct``: Ipopt on the spec's transcription; ``indirect``: the paper's adjoint method (projected NCG)."""
 
 
 @dataclass(frozen=True)
 class Evaluation:
-    """J, J^ε, densities and audits of one control on one grid."""
+    """J, J^ε, densities and audits of one control on one grid.
+
+    Attributes
+    ----------
+    J, J_eps
+        Eq. (3) and eq. (15).
+    states
+        ``(K + 1, N*M)``: the stacked cell averages at the interval boundaries.
+    mass_out
+        Mass that left the domain by T.
+    min_density
+        The smallest cell average at any interval boundary (an undershoot of the scheme if negative).
+    shape
+        Cells per axis of the grid.
+    switching_times
+        Control name → switching times in hours (:func:`popocp.optimize.switching.switching_times`).
+    """
 
     J: float
     J_eps: float
     states: np.ndarray
     mass_out: float
     min_density: float
+    shape: tuple[int, ...]
+    switching_times: dict[str, list[float]]
 
 
 def reduced_problem(problem: Problem, cells: int | tuple[int, ...] | None = None) -> ReducedProblem:
     """The discretised problem on the spec's grid (or with ``cells`` cells per axis)."""
     disc = problem.discretize(cells=cells)
-    if problem.steps_per_interval is not None and cells is None:
-        steps = problem.steps_per_interval
-    else:
+    steps = problem.transcription.steps_per_interval
+    if steps is None or cells is not None:
         steps = disc.rk4_steps(problem.interval)
-    return ReducedProblem(disc, problem.intervals, problem.horizon, problem.epsilon, steps)
+    return ReducedProblem(disc, problem.intervals, problem.horizon, problem.objective.on(disc, problem.interval), steps)
 
 
-def evaluate(reduced: ReducedProblem, controls: np.ndarray) -> Evaluation:
-    """Simulate ``controls`` and audit the densities (mass that left the domain, undershoot)."""
-    states = reduced.forward(controls)
-    disc = reduced.discretization
-    mass = disc.mass(states)
-    J = reduced.terminal_value(states)
-    return Evaluation(J, J - reduced.penalty(controls), states, float(mass[0] - mass[-1]), float(np.min(states)))
+def _evaluation(problem: Problem, reduced: ReducedProblem, controls: np.ndarray) -> Evaluation:
+    point = reduced.at(controls)
+    mass = reduced.discretization.mass(point.states)
+    return Evaluation(point.J, point.J_eps, point.states, float(mass[0] - mass[-1]), float(np.min(point.states)),
+                      reduced.discretization.grid.shape, schedule_switching_times(problem, point.controls))
+
+
+def evaluate(problem: Problem, controls: np.ndarray, *, cells: int | tuple[int, ...] | None = None) -> Evaluation:
+    """Simulate ``controls`` on the spec's grid (or on ``cells`` cells per axis) and audit the densities.
+
+    Parameters
+    ----------
+    problem
+        From :func:`popocp.load`.
+    controls
+        ``(K, C)`` piecewise-constant controls, e.g. from :func:`popocp.read_controls`.
+    cells
+        Another grid, e.g. ``problem.discretization.fine_shape`` for J_fine.
+
+    Returns
+    -------
+    Evaluation
+    """
+    return _evaluation(problem, reduced_problem(problem, cells), controls)
 
 
 def fine_value(problem: Problem, controls: np.ndarray) -> tuple[float, int]:
     """J of ``controls`` re-simulated on a grid ``fine_factor`` times finer per axis; returns ``(J_fine, cells)``."""
-    fine = reduced_problem(problem, cells=problem.refined_shape(problem.fine_factor))
-    return evaluate(fine, controls).J, fine.discretization.grid.size
+    fine = evaluate(problem, controls, cells=problem.discretization.fine_shape)
+    return fine.J, int(np.prod(fine.shape))
 
 
 def starting_guesses(problem: Problem) -> list[tuple[str, np.ndarray]]:
     """The spec's guess (or controls CSV) and ``multistart.random`` uniform random guesses."""
     guesses = [("controls csv" if problem.initial_guess is not None else "spec guess", problem.default_guess())]
-    rng = np.random.default_rng(problem.seed)
+    settings = problem.multistart
+    rng = np.random.default_rng(settings.seed)
     lower, upper = problem.model.control_lower, problem.model.control_upper
-    for i in range(problem.multistart_random):
-        guesses.append((f"random {i + 1} (seed {problem.seed})",
+    for i in range(settings.random):
+        guesses.append((f"random {i + 1} (seed {settings.seed})",
                         rng.uniform(lower, upper, size=(problem.intervals, len(problem.controls)))))
     return guesses
 
@@ -95,6 +130,7 @@ def solve(
     problem: Problem,
     method: str = "direct",
     *,
+    transcription: str | type[Transcription] | None = None,
     guess: np.ndarray | None = None,
     multistart: bool = True,
     verbose: bool = False,
@@ -107,9 +143,15 @@ def solve(
     problem
         From :func:`popocp.load`.
     method
-        ``"direct"``: the spec's transcription (``transcription.method``) and
-        Ipopt. ``"indirect"``: the paper's method, forward and adjoint sweeps
-        with projected nonlinear conjugate gradient (:mod:`popocp.optimize.indirect`).
+        A name in :data:`popocp.optimize.registry.METHODS`. ``"direct"``: the
+        spec's transcription (``transcription.method``) and NLP solver
+        (``solver.name``, Ipopt by default). ``"indirect"``: the paper's method,
+        forward and adjoint sweeps with projected nonlinear conjugate gradient
+        (:mod:`popocp.optimize.indirect`).
+    transcription
+        For the direct method: a registered transcription name or a class
+        following :class:`popocp.optimize.direct.base.Transcription`; replaces
+        the spec's ``transcription.method``.
     guess
         ``(K, C)`` initial controls; replaces the spec's guess and its random starts.
     multistart
@@ -122,42 +164,40 @@ def solve(
     Returns
     -------
     Result
-        The best of all starts by J^ε; ``result.starts`` lists every start.
+        The best of all starts by J^ε; ``result.starts`` holds every start with its own Solution.
     """
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r} (available: {', '.join(METHODS)})")
+    if method not in registry.METHODS:
+        raise ValueError(f"unknown method {method!r} (available: {', '.join(registry.METHODS)})")
     clock = time.perf_counter()
     reduced = reduced_problem(problem)
-    run_solver, name = _solver(problem, method, verbose)
+    run_solver, name = _solver(problem, method, transcription, verbose)
     guesses = [("given guess", np.asarray(guess, dtype=float))] if guess is not None else starting_guesses(problem)
     guesses = guesses if multistart else guesses[:1]
     starts: list[Start] = []
-    best = None
 
     def run(label: str, start: np.ndarray) -> None:
-        nonlocal best
         if announce:
-            announce(f"start '{label}' ({method}/{name}, {problem.grid_label(problem.grid_shape)} cells, "
-                     f"{problem.scheme})")
+            announce(f"start '{label}' ({method}/{name}, {problem.discretization.label} cells, "
+                     f"{problem.discretization.scheme})")
         solution = run_solver(reduced, start)
-        evaluation = evaluate(reduced, solution.controls)
-        starts.append(Start(label, evaluation.J_eps, solution.status, solution.iterations))
-        if best is None or evaluation.J_eps > best[2].J_eps + 1e-9 * abs(best[2].J_eps):  # ties keep the first
-            best = (label, solution, evaluation)
+        point = reduced.at(solution.controls)
+        starts.append(Start(label, point.J, point.J_eps, solution))
 
     try:
         for label, start in guesses:
             run(label, start)
-        first_best = best[1].controls
+        first_best = _best(starts).solution.controls
         model = problem.model
-        for shift in problem.multistart_shifts if multistart else ():
+        for shift in problem.multistart.shifts if multistart else ():
             run(f"best shifted by {shift:+d} intervals",
                 shifted(first_best, shift, model.control_lower, model.control_upper))
-    except SpecError as error:  # e.g. Ipopt rejected an option: name the spec it came from
+    except SpecError as error:  # e.g. the NLP solver rejected an option: name the spec it came from
         if error.source != "<spec>":
             raise
         raise SpecError(error.reason, source=problem.source, path=error.path) from None
-    label, solution, evaluation = best
+    winner = _best(starts)
+    solution = winner.solution
+    evaluation = _evaluation(problem, reduced, solution.controls)
     J_fine, fine_cells = fine_value(problem, solution.controls)
     disc = reduced.discretization
     n_states, cells = problem.model.n_states, disc.grid.size
@@ -167,7 +207,7 @@ def solve(
         transcription=name,
         success=solution.success,
         status=solution.status,
-        message=f"{name}: {solution.status} after {solution.iterations} iterations (start '{label}')",
+        message=f"{name}: {solution.status} after {solution.iterations} iterations (start '{winner.label}')",
         controls=solution.controls,
         x=disc.grid.axes[0].centers,
         y=disc.grid.axes[1].centers if problem.dimension == 2 else None,
@@ -177,7 +217,6 @@ def solve(
         J_eps=evaluation.J_eps,
         J_fine=J_fine,
         fine_cells=fine_cells,
-        iterations=sum(s.iterations for s in starts),
         wall_time_s=time.perf_counter() - clock,
         mass_out=evaluation.mass_out,
         min_density=evaluation.min_density,
@@ -185,32 +224,48 @@ def solve(
         multipliers=solution.multipliers,
         multipliers_source=solution.multipliers_source,
         starts=tuple(starts),
-        winner=label,
-        cost_history=solution.cost_history,
+        winner=starts.index(winner),
     )
 
 
-def _solver(problem: Problem, method: str, verbose: bool) -> tuple[Callable[[ReducedProblem, np.ndarray], Solution], str]:
+def _best(starts: list[Start]) -> Start:
+    """The start with the largest J^ε; a later one must beat it by more than 1e-9 relative (ties keep the first)."""
+    best = starts[0]
+    for start in starts[1:]:
+        if start.J_eps > best.J_eps + 1e-9 * abs(best.J_eps):
+            best = start
+    return best
+
+
+def _solver(problem: Problem, method: str, transcription: str | type[Transcription] | None,
+            verbose: bool) -> tuple[Callable[[ReducedProblem, np.ndarray], Solution], str]:
     """The solver of one start for ``method``, and its name for reports."""
-    options = NCGOptions(**problem.ncg_options)
+    ncg = NCGOptions(**problem.solver.ncg)
     progress = _print_ncg_iteration if verbose else None
     if method == "indirect":
-        return (lambda reduced, start: projected_ncg(reduced, start, options, progress)), "projected NCG"
-    transcription = TRANSCRIPTIONS[problem.transcription]()
-    if problem.presolve == "none":
-        return (lambda reduced, start: transcription.solve(reduced, start, problem.ipopt_options, verbose),
-                transcription.name)
+        return (lambda reduced, start: _timed(projected_ncg, reduced, start, ncg, progress)), "projected NCG"
+    chosen = registry.transcription(transcription or problem.transcription.method)()
+    nlp = registry.nlp_solver(problem.solver.name)
+    presolve = problem.transcription.presolve
+    if presolve == "none":
+        return (lambda reduced, start: _timed(chosen.solve, reduced, start, nlp, problem.solver.options, verbose),
+                chosen.name)
 
-    warm = problem.presolve == "ncg-warm"
-    ipopt = {**WARM_START_IPOPT, **problem.ipopt_options} if warm else problem.ipopt_options
+    warm = presolve == "ncg-warm"
+    options = {**WARM_START_IPOPT, **problem.solver.options} if warm else problem.solver.options
 
     def presolved(reduced: ReducedProblem, start: np.ndarray) -> Solution:
-        guess = projected_ncg(reduced, start, options, progress)
-        solution = transcription.solve(reduced, guess.controls, ipopt, verbose)
-        return dataclasses.replace(solution, stats={**solution.stats, "presolve_iterations": guess.iterations,
-                                                    "presolve_J_eps": float(guess.cost_history[-1, 1])})
+        guess = _timed(projected_ncg, reduced, start, ncg, progress)
+        return dataclasses.replace(_timed(chosen.solve, reduced, guess.controls, nlp, options, verbose), presolve=guess)
 
-    return presolved, f"{transcription.name} ({'warm-started from the NCG presolve' if warm else 'NCG presolve'})"
+    return presolved, f"{chosen.name} ({'warm-started from the NCG presolve' if warm else 'NCG presolve'})"
+
+
+def _timed(run: Callable[..., Solution], *arguments: Any) -> Solution:
+    """``run(*arguments)`` with its wall time recorded in the Solution."""
+    clock = time.perf_counter()
+    solution = run(*arguments)
+    return dataclasses.replace(solution, wall_time_s=time.perf_counter() - clock)
 
 
 def _print_ncg_iteration(iteration: int, J: float, J_eps: float, projected_gradient: float) -> None:

@@ -2,7 +2,18 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:
+    from popocp.spec.problem import Problem
+
+
+def schedule_switching_times(problem: Problem, controls: np.ndarray) -> dict[str, list[float]]:
+    """Control name → the switching times in hours of a ``(K, C)`` schedule (see :func:`switching_times`)."""
+    return {c.name: switching_times(controls[:, i], c.lower, c.upper, problem.interval)
+            for i, c in enumerate(problem.controls)}
 
 
 def switching_times(values: np.ndarray, lower: float, upper: float, interval: float, tolerance: float = 1e-3) -> list[float]:

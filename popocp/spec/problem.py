@@ -18,21 +18,22 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from popocp.discretize.grid import Grid, PlaneGrid
-from popocp.discretize.mol import Discretization
 from popocp.discretize.schemes import SCHEMES
-from popocp.spec.expressions import Expression, ExpressionError, parse_expression
 from popocp.io import read_controls_csv
+from popocp.model import Field, PopulationModel, Transition
+from popocp.optimize.objective import ControlCostL2, Objective, TerminalWeight
+from popocp.optimize.registry import NLP_SOLVERS, TRANSCRIPTIONS
+from popocp.spec.expressions import Expression, ExpressionError, parse_expression
 from popocp.spec.loading import apply_overrides
-from popocp.model import PopulationModel, Transition
 from popocp.spec.validation import failure, package_schema, read_input, validate
 
-TRANSCRIPTIONS = ("reduced", "multiple_shooting")
-"""Names accepted by ``transcription.method`` (see :mod:`popocp.optimize.direct`)."""
+if TYPE_CHECKING:
+    from popocp.discretize.mol import Discretization
 
 DEFAULTS: dict[str, Any] = {
     "intervals": 100,
@@ -40,7 +41,7 @@ DEFAULTS: dict[str, Any] = {
     "discretization": {"cells": 100, "scheme": "upwind5"},
     "transcription": {"method": "reduced", "steps_per_interval": "auto", "presolve": "ncg"},
     "multistart": {"random": 0, "shifts": [], "seed": 0},
-    "solver": {"ipopt": {}, "ncg": {}},
+    "solver": {"name": "ipopt", "ipopt": {}, "options": {}, "ncg": {}},
 }
 
 
@@ -76,29 +77,116 @@ class Control:
 
 
 @dataclass(frozen=True)
+class DiscretizationSettings:
+    """How the PDE is put on a grid (the spec's ``discretization`` section).
+
+    Attributes
+    ----------
+    shape
+        Cells per axis.
+    scheme
+        Name of the upwind-biased scheme (:data:`popocp.discretize.schemes.SCHEMES`).
+    fine_factor
+        Refinement per axis of the grid on which ``J_fine`` re-simulates a control.
+    """
+
+    shape: tuple[int, ...]
+    scheme: str
+    fine_factor: int
+
+    @property
+    def cells(self) -> int:
+        """Number of cells of the grid (all axes)."""
+        return math.prod(self.shape)
+
+    @property
+    def label(self) -> str:
+        """Cells per axis as text: ``"128"`` or ``"64×64"``."""
+        return grid_label(self.shape)
+
+    @property
+    def fine_shape(self) -> tuple[int, ...]:
+        """Cells per axis of the ``J_fine`` grid."""
+        return tuple(n * self.fine_factor for n in self.shape)
+
+
+@dataclass(frozen=True)
+class TranscriptionSettings:
+    """How the direct method turns the problem into an NLP (the spec's ``transcription`` section).
+
+    Attributes
+    ----------
+    method
+        A name in :data:`popocp.optimize.registry.TRANSCRIPTIONS`.
+    steps_per_interval
+        RK4 steps per control interval; None: from the Courant estimate.
+    presolve
+        ``ncg``, ``ncg-warm`` or ``none``: whether each start is first improved by the indirect method.
+    """
+
+    method: str
+    steps_per_interval: int | None
+    presolve: str
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """The NLP solver of the direct method and the NCG of the indirect one (the spec's ``solver`` section).
+
+    Attributes
+    ----------
+    name
+        A name in :data:`popocp.optimize.registry.NLP_SOLVERS` (``ipopt`` by default).
+    options
+        Passed to the NLP solver as they are (``solver.options``, or the shorthand ``solver.ipopt``).
+    ncg
+        Keyword arguments of :class:`popocp.optimize.indirect.NCGOptions`.
+    """
+
+    name: str
+    options: Mapping[str, Any]
+    ncg: Mapping[str, Any]
+
+
+@dataclass(frozen=True)
+class MultistartSettings:
+    """Which starts :func:`popocp.solve` runs (the spec's ``multistart`` section).
+
+    Attributes
+    ----------
+    random
+        Number of uniform random guesses after the spec's guess.
+    shifts
+        The first optimum shifted by these numbers of intervals, as further starts.
+    seed
+        Seed of the random guesses.
+    """
+
+    random: int
+    shifts: tuple[int, ...]
+    seed: int
+
+
+@dataclass(frozen=True)
 class Problem:
-    """A validated problem. Build it with :func:`popocp.load` or :func:`build_problem`."""
+    """A validated problem: the model, the objective, the discretisation, the method and the solver settings.
+
+    Build it with :func:`popocp.load` or :func:`build_problem`.
+    """
 
     name: str
     description: str
     domain: tuple[tuple[float, float], ...]
     horizon: float
     intervals: int
-    epsilon: float
     states: tuple[State, ...]
     controls: tuple[Control, ...]
     transitions: tuple[Transition, ...]
-    grid_shape: tuple[int, ...]
-    scheme: str
-    fine_factor: int
-    transcription: str
-    steps_per_interval: int | None
-    presolve: str
-    ipopt_options: Mapping[str, Any]
-    ncg_options: Mapping[str, Any]
-    multistart_random: int
-    multistart_shifts: tuple[int, ...]
-    seed: int
+    objective: Objective
+    discretization: DiscretizationSettings
+    transcription: TranscriptionSettings
+    solver: SolverSettings
+    multistart: MultistartSettings
     initial_guess: np.ndarray | None = field(compare=False)
     source: str = "<spec>"
     data: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
@@ -117,16 +205,6 @@ class Problem:
     def upper(self) -> float:
         """Upper end of the x-range."""
         return self.domain[0][1]
-
-    @property
-    def cells(self) -> int:
-        """Number of cells of the grid (all axes)."""
-        return math.prod(self.grid_shape)
-
-    @staticmethod
-    def grid_label(shape: tuple[int, ...]) -> str:
-        """Cells per axis as text: ``"128"`` or ``"64×64"``."""
-        return "×".join(map(str, shape))
 
     @property
     def interval(self) -> float:
@@ -156,29 +234,26 @@ class Problem:
             control_names=self.control_names,
             control_lower=np.array([c.lower for c in self.controls]),
             control_upper=np.array([c.upper for c in self.controls]),
-            velocities=tuple(tuple(self._field(v) for v in s.velocity) for s in self.states),
-            initial_densities=tuple(self._field(s.initial) for s in self.states),
-            weights=tuple(self._field(s.weight) for s in self.states),
+            velocities=tuple(tuple(self.field(v) for v in s.velocity) for s in self.states),
+            initial_densities=tuple(self.field(s.initial) for s in self.states),
             transitions=self.transitions,
         )
 
-    def _field(self, expression: Expression):
-        names = AXES[:self.dimension]
-        return lambda *coordinates: expression(**dict(zip(names, coordinates)))
+    def field(self, expression: Expression) -> Field:
+        """An expression of the spec as a vectorised function of the coordinates (``f(x)`` or ``f(x, y)``)."""
+        return _field(expression, self.dimension)
 
     def grid(self, cells: int | tuple[int, ...] | None = None) -> Grid | PlaneGrid:
         """The spec's grid, or one with ``cells`` cells per axis (an int: the same on every axis)."""
-        shape = self.grid_shape if cells is None else _shape(cells, self.dimension)
+        shape = self.discretization.shape if cells is None else _shape(cells, self.dimension)
         axes = [Grid(low, high, n) for (low, high), n in zip(self.domain, shape)]
         return axes[0] if self.dimension == 1 else PlaneGrid(*axes)
 
-    def refined_shape(self, factor: int) -> tuple[int, ...]:
-        """The spec's cells per axis, each times ``factor``."""
-        return tuple(n * factor for n in self.grid_shape)
-
     def discretize(self, cells: int | tuple[int, ...] | None = None, scheme: str | None = None) -> Discretization:
         """The model on a grid (the spec's, unless ``cells``/``scheme`` are given)."""
-        return Discretization(self.model, self.grid(cells), self.scheme if scheme is None else scheme)
+        from popocp.discretize.mol import Discretization
+
+        return Discretization(self.model, self.grid(cells), self.discretization.scheme if scheme is None else scheme)
 
     def default_guess(self) -> np.ndarray:
         """``(K, C)`` initial guess: the controls CSV if given, else each control's ``guess``."""
@@ -189,6 +264,16 @@ class Problem:
     def with_settings(self, settings: Mapping[str, Any] | Iterable[str]) -> Problem:
         """A copy with ``key.path`` settings applied and validated, e.g. ``{"discretization.cells": 200}``."""
         return build_problem(apply_overrides(dict(self.data), settings), self.source)
+
+
+def _field(expression: Expression, dimension: int) -> Field:
+    names = AXES[:dimension]
+    return lambda *coordinates: expression(**dict(zip(names, coordinates)))
+
+
+def grid_label(shape: tuple[int, ...]) -> str:
+    """Cells per axis as text: ``"128"`` or ``"64×64"``."""
+    return "×".join(map(str, shape))
 
 
 def _shape(cells: int | Iterable[int], dimension: int) -> tuple[int, ...]:
@@ -334,27 +419,37 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[tuple, int] 
         lows, highs = np.array([c.lower for c in controls]), np.array([c.upper for c in controls])
         guess = np.clip(guess, lows, highs)
 
+    solver = merged["solver"]
+    solver_name = solver.get("name", "ipopt")
+    if solver_name not in NLP_SOLVERS:
+        raise fail(("solver", "name"), f"unknown NLP solver {solver_name!r} (allowed: {', '.join(NLP_SOLVERS)})")
+    if transcription["presolve"] == "ncg-warm" and solver_name != "ipopt":
+        raise fail(("transcription", "presolve"), f"ncg-warm sets Ipopt's warm-start options; solver.name is "
+                                                  f"{solver_name!r} (use ncg or none)")
+    if solver.get("ipopt") and solver_name != "ipopt":
+        raise fail(("solver", "ipopt"), f"solver.ipopt is the shorthand for Ipopt's options, but solver.name is "
+                                        f"{solver_name!r} (use solver.options)")
     problem = Problem(
         name=merged["name"],
         description=merged.get("description", "").strip(),
         domain=tuple(domain),
         horizon=horizon,
         intervals=intervals,
-        epsilon=float(merged["epsilon"]),
         states=tuple(states),
         controls=tuple(controls),
         transitions=tuple(transitions),
-        grid_shape=_shape(cells, dimension),
-        scheme=disc["scheme"],
-        fine_factor=fine_factor,
-        transcription=transcription["method"],
-        steps_per_interval=None if steps == "auto" else int(steps),
-        presolve=transcription["presolve"],
-        ipopt_options=dict(merged["solver"]["ipopt"]),
-        ncg_options=dict(merged["solver"]["ncg"]),
-        multistart_random=int(merged["multistart"]["random"]),
-        multistart_shifts=tuple(int(s) for s in merged["multistart"]["shifts"]),
-        seed=int(merged["multistart"]["seed"]),
+        objective=Objective(
+            terminal=(TerminalWeight(tuple(_field(s.weight, dimension) for s in states)),),
+            control_cost=ControlCostL2(float(merged["epsilon"])),
+        ),
+        discretization=DiscretizationSettings(_shape(cells, dimension), disc["scheme"], fine_factor),
+        transcription=TranscriptionSettings(transcription["method"], None if steps == "auto" else int(steps),
+                                            transcription["presolve"]),
+        solver=SolverSettings(solver_name, {**solver.get("ipopt", {}), **solver.get("options", {})},
+                              dict(solver["ncg"])),
+        multistart=MultistartSettings(int(merged["multistart"]["random"]),
+                                      tuple(int(s) for s in merged["multistart"]["shifts"]),
+                                      int(merged["multistart"]["seed"])),
         initial_guess=guess,
         source=source,
         data=data,

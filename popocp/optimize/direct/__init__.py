@@ -1,4 +1,4 @@
-"""Direct transcriptions of the discretised problem, solved by Ipopt through ``casadi.nlpsol``.
+"""Direct transcriptions of the discretised problem, solved by Ipopt (or another NLP solver) through ``casadi.nlpsol``.
 
 Two transcriptions, looked up by name from ``transcription.method``:
 
@@ -19,17 +19,7 @@ Two transcriptions, looked up by name from ``transcription.method``:
 
 Both minimise ``−J^ε`` of eq. (15) over the box of control bounds, with the
 same RK4 stepper, so at the same control they give the same J^ε to round-off.
+
+The transcriptions and the NLP solvers are looked up by name in
+:mod:`popocp.optimize.registry`.
 """
-
-from __future__ import annotations
-
-from popocp.optimize.direct.base import Transcription
-from popocp.optimize.direct.multiple_shooting import MultipleShooting
-from popocp.optimize.direct.reduced_space import ReducedSpace
-
-TRANSCRIPTIONS: dict[str, type[Transcription]] = {
-    ReducedSpace.name: ReducedSpace,
-    MultipleShooting.name: MultipleShooting,
-}
-
-__all__ = ["TRANSCRIPTIONS", "MultipleShooting", "ReducedSpace", "Transcription"]

@@ -8,7 +8,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from popocp.optimize.direct.base import ipopt_options, make_solver, summarise
+from popocp.discretize.operators import casadi_interval_map
+from popocp.optimize.direct.base import NLPSolver, make_solver, summarise
 from popocp.optimize.reduced import ReducedProblem
 from popocp.optimize.solution import Solution
 
@@ -23,27 +24,27 @@ class MultipleShooting:
 
     name = "multiple_shooting"
 
-    def solve(self, problem: ReducedProblem, guess: np.ndarray, ipopt_user: Mapping[str, Any],
+    def solve(self, problem: ReducedProblem, guess: np.ndarray, solver: NLPSolver, options: Mapping[str, Any],
               verbose: bool) -> Solution:
         disc = problem.discretization
         intervals, n_controls = guess.shape
         size = disc.size
-        step = disc.casadi_rk4(problem.interval, problem.steps)
+        step = casadi_interval_map(problem.operators, problem.steps)
         variables = ca.MX.sym("w", n_controls + size, intervals)  # column k: (u_k, ρ_{k+1})
         controls, states = variables[:n_controls, :], variables[n_controls:, :]
         previous = ca.horzcat(ca.DM(disc.initial_state), states[:, :-1])
         defects = step.map(intervals)(previous, controls) - states
-        objective = (-ca.dot(ca.DM(disc.terminal_weights), states[:, -1])
-                     + problem.epsilon * problem.interval * ca.sumsqr(controls))
-        options = ipopt_options({"mumps_pivot_order": MUMPS_ORDERING, **ipopt_user}, verbose)
-        solver = make_solver("popocp_multiple_shooting",
-                             {"x": ca.vec(variables), "f": objective, "g": ca.vec(defects)}, options)
+        objective = -problem.objective.casadi(states[:, -1], controls)
+        nlp_options = solver.options({"mumps_pivot_order": MUMPS_ORDERING, **options} if solver.name == "ipopt"
+                                     else options, verbose)
+        nlpsol = make_solver("popocp_multiple_shooting", solver,
+                             {"x": ca.vec(variables), "f": objective, "g": ca.vec(defects)}, nlp_options)
         lower = np.vstack([np.tile(disc.model.control_lower[:, None], intervals), np.full((size, intervals), -np.inf)])
         upper = np.vstack([np.tile(disc.model.control_upper[:, None], intervals), np.full((size, intervals), np.inf)])
         start = np.vstack([guess.T, problem.forward(guess)[1:].T])
-        solution = solver(x0=start.T.ravel(), lbx=lower.T.ravel(), ubx=upper.T.ravel(), lbg=0, ubg=0)
+        solution = nlpsol(x0=start.T.ravel(), lbx=lower.T.ravel(), ubx=upper.T.ravel(), lbg=0, ubg=0)
         optimum = np.asarray(solution["x"]).reshape(intervals, n_controls + size)
         result_controls = np.clip(optimum[:, :n_controls], disc.model.control_lower, disc.model.control_upper)
         multipliers = np.asarray(solution["lam_g"]).reshape(intervals, size)
-        status, success, iterations, stats = summarise(solver)
+        status, success, iterations, stats = summarise(nlpsol)
         return Solution(result_controls, status, success, iterations, multipliers, "ipopt", stats)

@@ -8,8 +8,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from popocp.optimize.direct.base import ipopt_options, make_solver, summarise
-from popocp.optimize.reduced import ReducedProblem
+from popocp.optimize.direct.base import NLPSolver, make_solver, summarise
+from popocp.optimize.reduced import LastPoint, ReducedProblem
 from popocp.optimize.solution import Solution
 
 
@@ -49,18 +49,19 @@ class ReducedSpace:
 
     name = "reduced"
 
-    def solve(self, problem: ReducedProblem, guess: np.ndarray, ipopt_user: Mapping[str, Any],
+    def solve(self, problem: ReducedProblem, guess: np.ndarray, solver: NLPSolver, options: Mapping[str, Any],
               verbose: bool) -> Solution:
         shape = guess.shape
         n = guess.size
         dense = ca.Sparsity.dense
         x_sp, scalar, empty = dense(n, 1), dense(1, 1), dense(0, 1)
+        last = LastPoint(problem)  # objective, gradient and Hessian of one iterate share the sweeps
 
-        def u(x: np.ndarray) -> np.ndarray:
-            return x.reshape(shape)
+        def at(x: np.ndarray):
+            return last(x.reshape(shape))
 
         def gradient(x: np.ndarray) -> np.ndarray:
-            return -problem.gradient(u(x)).reshape(-1, 1)
+            return -at(x).gradient.reshape(-1, 1)
 
         # nlpsol builds its gradient function from f's derivative even though grad_f is given, so f needs a
         # Jacobian to exist at construction; Ipopt's iterations call grad_f and hess_lag only.
@@ -71,23 +72,24 @@ class ReducedSpace:
             keep.append(function)
             return function
 
-        objective = _NumpyFunction("f", [x_sp], [scalar], lambda x: [-problem.objective(u(x))], jacobian)
+        objective = _NumpyFunction("f", [x_sp], [scalar], lambda x: [-at(x).J_eps], jacobian)
+
         def value_and_gradient(x: np.ndarray, p: np.ndarray) -> list:
-            _, value, grad = problem.value_and_gradient(u(x))
-            return [-value, -grad.reshape(-1, 1)]
+            point = at(x)
+            return [-point.J_eps, -point.gradient.reshape(-1, 1)]
 
         grad_f = _NumpyFunction("grad_f", [x_sp, empty], [scalar, x_sp], value_and_gradient)
         hess_lag = _NumpyFunction(
             "hess_lag", [x_sp, empty, scalar, empty], [ca.Sparsity.upper(n)],
-            lambda x, p, lam_f, lam_g: [ca.triu(ca.DM(-lam_f.item() * problem.hessian(u(x))))],
+            lambda x, p, lam_f, lam_g: [ca.triu(ca.DM(-lam_f.item() * at(x).hessian()))],
         )
         x = ca.MX.sym("u", n)
-        options = {**ipopt_options(ipopt_user, verbose), "grad_f": grad_f, "hess_lag": hess_lag}
-        solver = make_solver("popocp_reduced", {"x": x, "f": objective(x)}, options)
+        nlp_options = {**solver.options(options, verbose), "grad_f": grad_f, "hess_lag": hess_lag}
+        nlpsol = make_solver("popocp_reduced", solver, {"x": x, "f": objective(x)}, nlp_options)
         lower = np.broadcast_to(problem.discretization.model.control_lower, shape).ravel()
         upper = np.broadcast_to(problem.discretization.model.control_upper, shape).ravel()
-        solution = solver(x0=np.clip(guess, lower.reshape(shape), upper.reshape(shape)).ravel(), lbx=lower, ubx=upper)
+        solution = nlpsol(x0=np.clip(guess, lower.reshape(shape), upper.reshape(shape)).ravel(), lbx=lower, ubx=upper)
         controls = np.clip(np.asarray(solution["x"]).reshape(shape), lower.reshape(shape), upper.reshape(shape))
-        status, success, iterations, stats = summarise(solver)
+        status, success, iterations, stats = summarise(nlpsol)
         multipliers = -problem.adjoint(controls)[1:]
         return Solution(controls, status, success, iterations, multipliers, "discrete adjoint", stats)
