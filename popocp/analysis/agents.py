@@ -164,7 +164,7 @@ class AgentSimulation:
             f"robots       {self.robots:,} (seed {self.seed}, {'exact' if self.exact else f'RK4 dt = {self.dt}'})",
             (f"J (robots)   {self.J_mc:.6f} ± {1.96 * self.standard_error:.6f}  (95%: [{low:.6f}, {high:.6f}], "
             f"99%: [{low99:.6f}, {high99:.6f}])"),
-            (f"J (PDE)      {self.J:.6f} on the solve grid, J_fine {self.J_fine:.6f} ({self._fine_grid} cells)"
+            (f"J (PDE)      {self.J:.6f} on the solve grid, J_fine {self.J_fine:.6f} ({self.fine_grid_label} cells)"
             f" {'inside' if low99 <= self.J_fine <= high99 else 'OUTSIDE'} the 99% interval"),
             f"lost         {self.lost} robots left the domain ({self.lost / self.robots:.2e})",
             f"wall time    {self.wall_time_s:.2f} s",
@@ -175,7 +175,7 @@ class AgentSimulation:
         return "\n".join(lines)
 
     @property
-    def _fine_grid(self) -> str:
+    def fine_grid_label(self) -> str:
         """The fine grid's cells per axis, e.g. ``800`` or ``128×128``."""
         return grid_label(self.problem.discretization.fine_shape)
 
@@ -185,59 +185,12 @@ class AgentSimulation:
         On an interval, one panel per state with the histograms (filled) over
         the PDE densities (lines). In the plane, one row per snapshot time and,
         for every state, the histogram and the PDE density side by side as
-        heatmaps on one colour scale per state.
+        heatmaps on one colour scale per state. Drawn by
+        :func:`popocp.plotting.robots.plot_robots`.
         """
-        return self._plot_line() if self.problem.dimension == 1 else self._plot_plane()
+        from popocp.plotting.robots import plot_robots
 
-    def _shown_states(self) -> list[int]:
-        """The states with PDE mass at some snapshot (all of them if none has any)."""
-        n_states = len(self.problem.states)
-        shown = [i for i in range(n_states) if any(np.any(s.density[i] > 1e-9) for s in self.snapshots)]
-        return shown or list(range(n_states))
-
-    def _plot_line(self) -> Figure:
-        import matplotlib.pyplot as plt
-
-        shown = self._shown_states()
-        figure, axes = plt.subplots(len(shown), 1, sharex=True, figsize=(7, 2.3 * len(shown) + 0.6),
-                                    constrained_layout=True)
-        for ax, i in zip(np.atleast_1d(axes), shown):
-            for j, snap in enumerate(self.snapshots):
-                ax.stairs(snap.histogram[i], self.bin_edges, color=f"C{j}", alpha=0.45, fill=True)
-                ax.stairs(snap.density[i], self.bin_edges, color=f"C{j}", lw=1.2, label=f"t = {snap.t:.2f} h")
-            ax.set_ylabel(f"ρ ({self.problem.state_names[i]})")
-            ax.legend(fontsize="small", ncols=2)
-        np.atleast_1d(axes)[0].set_title(f"{self.robots:,} robots (filled) against the PDE on {self.fine_cells} cells",
-                                          fontsize="small")
-        np.atleast_1d(axes)[-1].set_xlabel("x")
-        return figure
-
-    def _plot_plane(self) -> Figure:
-        import matplotlib.pyplot as plt
-
-        shown, names = self._shown_states(), self.problem.state_names
-        (x0, x1), (y0, y1) = self.problem.domain
-        width = 1.7
-        figure, axes = plt.subplots(len(self.snapshots), 2 * len(shown), sharex=True, sharey=True, squeeze=False,
-                                    figsize=(2 * len(shown) * width + 1.2 * len(shown),
-                                             len(self.snapshots) * width * (y1 - y0) / (x1 - x0) + 0.9),
-                                    constrained_layout=True)
-        for column, i in enumerate(shown):
-            pair = axes[:, 2 * column:2 * column + 2]
-            top = max(max(float(s.histogram[i].max()), float(s.density[i].max())) for s in self.snapshots) or 1.0
-            for row, snap in enumerate(self.snapshots):
-                for ax, values in zip(pair[row], (snap.histogram[i], snap.density[i])):
-                    mesh = ax.pcolormesh(*self.bin_edges, values.T, vmin=0.0, vmax=top, cmap="viridis")
-                    ax.set_aspect("equal")
-            pair[0, 0].set_title(f"{names[i]}: robots", fontsize="small")
-            pair[0, 1].set_title(f"{names[i]}: PDE", fontsize="small")
-            figure.colorbar(mesh, ax=pair, shrink=0.6, label=f"ρ ({names[i]})")
-        for row, snap in enumerate(self.snapshots):
-            axes[row, 0].set_ylabel(f"t = {snap.t:.2f} h\ny")
-        for ax in axes[-1]:
-            ax.set_xlabel("x")
-        figure.suptitle(f"{self.robots:,} robots against the PDE on {self._fine_grid} cells", fontsize="small")
-        return figure
+        return plot_robots(self)
 
 
 def simulate(

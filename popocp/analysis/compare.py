@@ -83,28 +83,13 @@ class Comparison:
         return "\n".join(lines)
 
     def plot(self) -> Figure:
-        """Both controls overlaid, and the indirect cost history (like the paper's Fig. 2)."""
-        import matplotlib.pyplot as plt
+        """Both controls overlaid, and the indirect cost history (like the paper's Fig. 2).
 
-        controls = self.direct.problem.controls
-        figure, axes = plt.subplots(len(controls) + 1, 1, figsize=(7, 1.7 * len(controls) + 2.6),
-                                    constrained_layout=True)
-        for c, (ax, control) in enumerate(zip(axes, controls)):
-            ax.stairs(self.direct.controls[:, c], self.direct.t, baseline=None, label="direct", lw=2.2, color="C0")
-            ax.stairs(self.indirect.controls[:, c], self.indirect.t, baseline=None, label="indirect", lw=1.2,
-                      color="C3", ls="--")
-            ax.set_ylabel(control.name)
-        axes[0].legend(fontsize="small")
-        axes[len(controls) - 1].set_xlabel("t [h]")
-        history = self.indirect.cost_history
-        iterations = np.arange(history.shape[0])
-        axes[-1].plot(iterations, history[:, 0], label="J", color="C2")
-        axes[-1].plot(iterations, history[:, 1], label="J^ε", color="k", ls=":")
-        axes[-1].axhline(self.direct.J_eps, color="C0", lw=0.8, label="direct J^ε")
-        axes[-1].set_xlabel("indirect iteration (all starts: winning start shown)")
-        axes[-1].set_ylabel("cost")
-        axes[-1].legend(fontsize="small")
-        return figure
+        Drawn by :func:`popocp.plotting.compare.plot_comparison`.
+        """
+        from popocp.plotting.compare import plot_comparison
+
+        return plot_comparison(self)
 
 
 def _times(values: list[float]) -> str:

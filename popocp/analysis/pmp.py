@@ -195,27 +195,10 @@ class CheckReport:
         return [c.name for c in self.controls_checked].index(control.name)
 
     def plot(self) -> Figure:
-        """u_c and I_c on shared time axes."""
-        import matplotlib.pyplot as plt
+        """u_c and I_c on shared time axes, violations shaded (see :func:`popocp.plotting.check.plot_check`)."""
+        from popocp.plotting.check import plot_check
 
-        n = len(self.controls_checked)
-        figure, axes = plt.subplots(n, 1, sharex=True, figsize=(7, 2.0 * n + 0.6), constrained_layout=True)
-        edges = np.linspace(0, self.problem.horizon, self.problem.intervals + 1)
-        for i, (ax, c) in enumerate(zip(np.atleast_1d(axes), self.controls_checked)):
-            ax.stairs(self.controls[:, i], edges, baseline=None, color=f"C{i}", label=c.name)
-            bounds = self.problem.controls[i]
-            margin = 0.1 * (bounds.upper - bounds.lower)
-            ax.set_ylim(bounds.lower - margin, bounds.upper + margin)
-            ax.set_ylabel(c.name)
-            twin = ax.twinx()
-            twin.plot(self.t, self.switching_functions[i], color="k", lw=0.9, label=f"I_{c.name}")
-            twin.axhline(0, color="0.6", lw=0.6)
-            twin.set_ylabel(f"I ({c.name})")
-            for k in c.violations:
-                ax.axvspan(edges[k], edges[k + 1], color="r", alpha=0.25)
-        np.atleast_1d(axes)[-1].set_xlabel("t [h]")
-        np.atleast_1d(axes)[0].set_title(self.verdict(), fontsize="small")
-        return figure
+        return plot_check(self)
 
 
 def _join(values) -> str:

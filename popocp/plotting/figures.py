@@ -217,7 +217,8 @@ def weight_levels(weight: np.ndarray) -> list[float]:
 
 
 def plane_heatmap(ax: Axes, problem: Problem, density: np.ndarray, scale: Normalize,
-                  weight: tuple[np.ndarray, np.ndarray, np.ndarray] | None, mask: np.ndarray) -> AxesImage:
+                  weight: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                  mask: np.ndarray | None = None) -> AxesImage:
     """Draw a density in the plane as a heatmap with the weight contours and the obstacle.
 
     Parameters
@@ -227,15 +228,18 @@ def plane_heatmap(ax: Axes, problem: Problem, density: np.ndarray, scale: Normal
     problem
         The problem (for its rectangle).
     density
-        ``(nx, ny)`` cell averages, as :meth:`popocp.optimize.result.Result.density`; each
-        cell is drawn as one flat rectangle (transposed, origin lower left).
+        ``(nx, ny)`` values on equal cells of the problem's rectangle, such as the
+        cell averages of :meth:`popocp.optimize.result.Result.density` or the bins
+        of a robot histogram; each cell is drawn as one flat rectangle
+        (transposed, origin lower left).
     scale
         The colour scale (see :func:`colour_scale`).
     weight
         ``(X, Y, W)`` from :func:`weight_samples`, drawn as contour lines at
-        :func:`weight_levels` (negative levels dashed), or None.
+        :func:`weight_levels` (negative levels dashed); None draws none.
     mask
-        ``(nx, ny)`` obstacle cells (see :func:`obstacle_mask`), drawn grey.
+        Obstacle cells (see :func:`obstacle_mask`) over the problem's rectangle,
+        drawn grey; None draws none. Its grid need not be that of ``density``.
 
     Returns
     -------
@@ -250,7 +254,7 @@ def plane_heatmap(ax: Axes, problem: Problem, density: np.ndarray, scale: Normal
                       interpolation="nearest", aspect="equal")
     if weight is not None:
         ax.contour(*weight, levels=weight_levels(weight[2]), colors=WEIGHT_COLOR, linewidths=0.9)
-    if np.any(mask):
+    if mask is not None and np.any(mask):
         ax.imshow(np.ma.masked_array(np.ones(mask.T.shape), mask=~mask.T), origin="lower", extent=extent,
                   cmap=ListedColormap([OBSTACLE_COLOR]), interpolation="nearest", aspect="equal")
     return image
