@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import popocp
+from popocp.plotting import animation
 from popocp.plotting import figures as plots
 
 from .conftest import ROOT
@@ -159,39 +160,53 @@ def test_overview_puts_the_controls_beside_the_density_panels(gather):
 
 
 @UNRENDERED
-def test_animation_has_one_frame_per_time_and_shows_the_densities(gather):
+def test_animation_has_one_frame_per_time(gather):
     from matplotlib.animation import FuncAnimation
 
     anim = gather.animate()
     assert isinstance(anim, FuncAnimation)
     assert len(list(anim.new_frame_seq())) == len(gather.t)
-    shown = with_mass(gather)
-    panels = heatmaps(anim._fig)
-    assert [ax.get_title() for ax in panels] == [f"ρ ({gather.problem.state_names[i]})" for i in shown]
-    for frame in (0, len(gather.t) - 1):
-        artists = anim._init_func() if frame == 0 else anim._func(frame)
-        images = [a for a in artists if hasattr(a, "get_array")]
-        assert len(images) == len(shown)
-        for image, i in zip(images, shown):
-            np.testing.assert_array_equal(image.get_array(), gather.density(i, frame).T)
-            assert image.norm.vmax == pytest.approx(np.max(gather.rho[i]))  # one scale over the whole horizon
-        assert f"t = {gather.t[frame]:.2f} h" in anim._fig._suptitle.get_text()
-    for ax in panels:
-        np.testing.assert_array_equal(~np.ma.getmaskarray(ax.images[1].get_array()),
-                                      plots.obstacle_mask(gather.problem).T)
     del anim
 
 
+def test_the_frames_show_the_densities_on_one_scale_with_the_time_in_the_title(gather):
+    figure, update = animation.movie(gather)
+    shown = with_mass(gather)
+    panels = heatmaps(figure)
+    assert [ax.get_title() for ax in panels] == [f"ρ ({gather.problem.state_names[i]})" for i in shown]
+    for frame in (0, len(gather.t) - 1):
+        *images, title = update(frame)
+        assert len(images) == len(shown)
+        for image, ax, i in zip(images, panels, shown):
+            assert image is ax.images[0]
+            np.testing.assert_array_equal(image.get_array(), gather.density(i, frame).T)
+            assert image.norm.vmax == pytest.approx(np.max(gather.rho[i]))  # one scale over the whole horizon
+        assert f"t = {gather.t[frame]:.2f} h" in title.get_text()
+    for ax in panels:
+        np.testing.assert_array_equal(~np.ma.getmaskarray(ax.images[1].get_array()),
+                                      plots.obstacle_mask(gather.problem).T)
+
+
 @UNRENDERED
-def test_animation_selects_states_and_saves_as_gif(corner, tmp_path):
+def test_animation_selects_states_and_saves_every_frame_as_gif(corner, tmp_path):
+    import matplotlib.pyplot as plt
     from matplotlib.animation import PillowWriter
     from PIL import Image
 
     anim = corner.animate(states=["b"], interval_ms=10)
-    assert [ax.get_title() for ax in heatmaps(anim._fig)] == ["ρ (b)"]
+    figure = plt.gcf()  # the animation's figure: the last one created
+    assert [ax.get_title() for ax in heatmaps(figure)] == ["ρ (b)"]
     with pytest.raises(ValueError, match="unknown state"):
         corner.animate(states=["nope"])
-    anim.save(tmp_path / "b.gif", writer=PillowWriter(fps=5), dpi=40)
+    b, drawn = corner.problem.state_names.index("b"), []
+
+    def check_frame(frame: int, total: int) -> None:  # called once the figure shows the frame
+        assert total == len(corner.t)
+        np.testing.assert_array_equal(heatmaps(figure)[0].images[0].get_array(), corner.density(b, frame).T)
+        drawn.append(frame)
+
+    anim.save(tmp_path / "b.gif", writer=PillowWriter(fps=5), dpi=40, progress_callback=check_frame)
+    assert drawn == list(range(len(corner.t)))
     with Image.open(tmp_path / "b.gif") as gif:
         assert gif.n_frames == len(corner.t)
     del anim

@@ -101,23 +101,26 @@ def test_animate_has_one_frame_per_boundary_time():
     import matplotlib.pyplot as plt
     from matplotlib.animation import FuncAnimation
 
+    from popocp.plotting.animation import movie
+
     result = popocp.solve(two_state_problem(cells=20, intervals=6))
     anim = result.animate()
     try:
         assert isinstance(anim, FuncAnimation)
         frames = list(anim.new_frame_seq())
         assert len(frames) == len(result.t) == 7
-        # draw the first and the last frame, as saving would (FuncAnimation keeps no public handle on them)
-        anim._init_func()
-        artists = anim._func(frames[-1])
+        # the figure and frame function that animate wraps: draw the first and the last frame, as saving would
+        figure, update = movie(result)
+        update(frames[0])
+        artists = update(frames[-1])
         lines = [a for a in artists if hasattr(a, "get_ydata")]
         shown = [i for i in range(result.rho.shape[0]) if np.max(np.abs(result.rho[i])) > 1e-9]
         assert len(lines) == len(shown)
         for line, i in zip(lines, shown):
             np.testing.assert_array_equal(line.get_ydata(), result.rho[i, -1])
-        assert f"t = {result.t[-1]:.2f} h" in anim._fig.axes[0].get_title()
+        assert f"t = {result.t[-1]:.2f} h" in figure.axes[0].get_title()
         buffer = io.BytesIO()
-        anim._fig.savefig(buffer, format="png")
+        figure.savefig(buffer, format="png")
         assert buffer.getvalue().startswith(b"\x89PNG")
     finally:
         plt.close("all")
@@ -135,7 +138,8 @@ def test_animate_selects_states_by_name_and_rejects_unknown_ones():
     result = popocp.solve(two_state_problem(cells=20, intervals=6))
     try:
         anim = result.animate(states=["b"], interval_ms=10)
-        assert len(anim._fig.axes) == 1 and "b" in anim._fig.axes[0].get_ylabel()
+        figure = plt.gcf()  # the animation's figure: the last one created
+        assert len(figure.axes) == 1 and "b" in figure.axes[0].get_ylabel()
         with pytest.raises(ValueError, match="unknown state"):
             result.animate(states=["nope"])
         del anim

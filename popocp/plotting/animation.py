@@ -1,8 +1,11 @@
 """Animation of the densities over time: the paper's Figs. 4-5 as a movie.
 
 On an interval every state is a curve; in the plane a heatmap (see
-:func:`popocp.plotting.figures.plane_heatmap`). pyplot is imported only inside
-:func:`animate`, so importing popocp stays light.
+:func:`popocp.plotting.figures.plane_heatmap`). :func:`movie` builds the
+figure and its frame function; :func:`animate` wraps them in a
+:class:`matplotlib.animation.FuncAnimation` and :func:`save_gif` writes their
+frames. pyplot is imported only inside the functions that draw, so importing
+popocp stays light.
 """
 
 from __future__ import annotations
@@ -111,7 +114,7 @@ def animate(result: Result, interval_ms: int = 80, states: Sequence[str | int] |
     """
     from matplotlib.animation import FuncAnimation
 
-    figure, update = _movie(result, states)
+    figure, update = movie(result, states)
 
     def init():
         return update(0)
@@ -119,11 +122,33 @@ def animate(result: Result, interval_ms: int = 80, states: Sequence[str | int] |
     return FuncAnimation(figure, update, frames=len(result.t), init_func=init, interval=interval_ms, blit=False)
 
 
-def _movie(result: Result, states: Sequence[str | int] | None) -> tuple[Figure, Update]:
-    """The figure and its per-frame update for the chosen states (the line or the plane layout)."""
+def movie(result: Result, states: Sequence[str | int] | None = None) -> tuple[Figure, Update]:
+    """The figure of :func:`animate` and its frame function, without the animation around them.
+
+    Parameters
+    ----------
+    result
+        A solved problem.
+    states
+        State names or indices to show (see :func:`shown_states`).
+
+    Returns
+    -------
+    figure : matplotlib.figure.Figure
+        The figure, drawn at the first time ``result.t[0]``.
+    update : callable
+        ``update(k)`` redraws the figure at the time ``result.t[k]`` and returns
+        the artists it changed: per shown state its line (on an interval) or
+        image (in the plane), then the title text.
+
+    Raises
+    ------
+    ValueError
+        As :func:`shown_states`.
+    """
     indices = shown_states(result, states)
-    movie = _plane_movie if result.problem.dimension == 2 else _line_movie
-    return movie(result, indices)
+    layout = _plane_movie if result.problem.dimension == 2 else _line_movie
+    return layout(result, indices)
 
 
 def _line_movie(result: Result, indices: list[int]) -> tuple[Figure, Update]:
@@ -196,7 +221,7 @@ def _plane_movie(result: Result, indices: list[int]) -> tuple[Figure, Update]:
 
 
 def save_gif(result: Result, path: Path, interval_ms: int = 80) -> Path:
-    """Write the frames of :func:`animate` (every state with mass) as a GIF, atomically.
+    """Write the frames of :func:`movie` (every state with mass) as a GIF, atomically.
 
     Each frame is drawn once, with the first frame's layout, and Pillow (matplotlib's
     own image dependency) assembles the GIF in memory before it is written.
@@ -208,7 +233,7 @@ def save_gif(result: Result, path: Path, interval_ms: int = 80) -> Path:
 
     from popocp.io import write_atomic
 
-    figure, update = _movie(result, None)
+    figure, update = movie(result)
     try:
         figure.canvas.draw()
         figure.set_layout_engine("none")  # the frames differ only in their data
