@@ -1,38 +1,103 @@
-"""The direct sparse kernels against scipy's own products."""
+"""The direct sparse kernels against scipy's own products, on the compiled fast path and on its public fallback."""
 
 import math
+import sys
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
 
+from popocp.discretize import kernels
 from popocp.discretize.kernels import CSR
 from popocp.discretize.operators import GeneratorFamily
 
 from .conftest import two_state_problem
 
+#: The compiled kernels found at import; None where this scipy has none that work.
+COMPILED = kernels.COMPILED_KERNELS
+
+
+@pytest.fixture(params=["compiled", "public"])
+def path(request, monkeypatch) -> str:
+    """Run a test on the compiled kernels (where this scipy has them) and on scipy's public ``@``."""
+    if request.param == "compiled":
+        if COMPILED is None:
+            pytest.skip("scipy's compiled CSR kernels are unavailable here: only the public path runs")
+        monkeypatch.setattr(kernels, "COMPILED_KERNELS", COMPILED)
+    else:
+        monkeypatch.setattr(kernels, "COMPILED_KERNELS", None)
+    return request.param
+
 
 @pytest.mark.parametrize("columns", [None, 1, 7])
-def test_product_matches_scipy(columns):
+def test_product_matches_scipy(columns, path):
     rng = np.random.default_rng(3)
     matrix = sp.random(40, 30, density=0.2, random_state=4, format="coo")
     x = rng.normal(size=(30,) if columns is None else (30, columns))
     np.testing.assert_allclose(CSR.of(matrix) @ x, matrix.tocsr() @ x, rtol=1e-14, atol=1e-14)
     start = rng.normal(size=(40,) if columns is None else (40, columns))
     out = start.copy()
-    CSR.of(matrix).scaled(0.5).multiply_add(x, out)
+    assert CSR.of(matrix).scaled(0.5).multiply_add(x, out) is out
     np.testing.assert_allclose(out, start + 0.5 * (matrix.tocsr() @ x), rtol=1e-14, atol=1e-14)
 
 
-def test_non_contiguous_operand_and_shape_errors():
+def test_non_contiguous_operand_and_shape_errors(path):
     matrix = sp.random(10, 10, density=0.3, random_state=5)
     x = np.arange(40.0).reshape(10, 4)[:, ::2]
     np.testing.assert_allclose(CSR.of(matrix) @ x, matrix.tocsr() @ x, rtol=1e-14)
     with pytest.raises(ValueError, match="shape mismatch"):
         CSR.of(matrix) @ np.ones(9)
+    with pytest.raises(ValueError, match="shape mismatch"):
+        CSR.of(matrix).multiply_add(np.ones((10, 2)), np.ones((2, 10)).T)  # out not C-contiguous
 
 
-def test_generator_against_the_assembled_matrix():
+@pytest.mark.skipif(COMPILED is None, reason="scipy's compiled CSR kernels are unavailable here")
+@pytest.mark.parametrize("seed", range(4))
+def test_the_compiled_kernels_and_the_public_fallback_agree(seed, monkeypatch):
+    rng = np.random.default_rng(seed)
+    rows, cols = rng.integers(1, 60, size=2)
+    matrix = CSR.of(sp.random(rows, cols, density=rng.uniform(0.02, 0.5), random_state=seed))
+    for operand in (rng.normal(size=cols), rng.normal(size=(cols, 1)), rng.normal(size=(cols, 9))):
+        start = rng.normal(size=(rows, *operand.shape[1:]))
+        products = []
+        for kernel in (COMPILED, None):
+            monkeypatch.setattr(kernels, "COMPILED_KERNELS", kernel)
+            products.append((matrix @ operand, matrix.multiply_add(operand, start.copy())))
+        (fast, fast_added), (public, public_added) = products
+        np.testing.assert_allclose(fast, public, rtol=1e-14, atol=1e-14)
+        np.testing.assert_allclose(fast_added, public_added, rtol=1e-14, atol=1e-14)
+
+
+def _wrong(*args) -> None:
+    """A kernel that leaves ``out`` unchanged."""
+
+
+def _raises(*args) -> None:
+    raise TypeError("a changed signature")
+
+
+@pytest.mark.parametrize("module", [
+    None,  # the private module is gone
+    SimpleNamespace(),  # it has no kernels
+    SimpleNamespace(csr_matvec=_raises, csr_matvecs=_raises),
+    SimpleNamespace(csr_matvec=_wrong, csr_matvecs=_wrong),
+    SimpleNamespace(csr_matvec=COMPILED[0] if COMPILED else _raises, csr_matvecs=_wrong),  # one of two works
+], ids=["missing", "empty", "raising", "wrong", "one-wrong"])
+def test_a_changed_private_module_selects_the_public_fallback(module, monkeypatch):
+    monkeypatch.setitem(sys.modules, kernels.SPARSETOOLS, module)
+    assert kernels.compiled_kernels() is None
+
+
+@pytest.mark.skipif(COMPILED is None, reason="scipy's compiled CSR kernels are unavailable here")
+def test_the_compiled_kernels_are_chosen_where_they_work():
+    found = kernels.compiled_kernels()
+    assert found is not None and found == COMPILED
+    module = sys.modules[kernels.SPARSETOOLS]
+    assert found == (module.csr_matvec, module.csr_matvecs)
+
+
+def test_generator_against_the_assembled_matrix(path):
     """A(u) x, A(u)ᵀ x, B_c x and the RK4 step against scipy and the dense Taylor polynomial."""
     problem = two_state_problem(cells=12, intervals=4)
     disc = problem.discretize()
