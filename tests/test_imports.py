@@ -1,9 +1,15 @@
-"""What modules load: figures only in popocp.plotting."""
+"""What modules load: figures only in popocp.plotting, and a light start (no casadi, scipy, matplotlib)."""
 
 from __future__ import annotations
 
 import ast
+import json
+import re
+import subprocess
+import sys
 from pathlib import Path
+
+import pytest
 
 from .conftest import ROOT
 
@@ -11,6 +17,12 @@ PACKAGE = ROOT / "popocp"
 
 #: Where figures are drawn (paths relative to the package): the plotting subpackage and the platoon's own figures.
 DRAWING = ("plotting/", "platoon/plots.py")
+
+#: The libraries that a light start must not load.
+HEAVY = ("casadi", "scipy", "matplotlib")
+
+#: Most that ``import popocp`` may take (cumulative, from ``python -X importtime``).
+IMPORT_SECONDS = 0.3
 
 
 def outside_drawing() -> list[Path]:
@@ -94,3 +106,49 @@ def test_no_module_outside_the_plotting_code_imports_matplotlib_but_for_typing()
     imports = {p.relative_to(ROOT).as_posix(): lines for p in outside_drawing()
                if (lines := runtime_imports(p.read_text(), "matplotlib"))}
     assert imports == {}, "import matplotlib in popocp/plotting/, elsewhere only under TYPE_CHECKING"
+
+
+def loaded_by(code: str) -> list[str]:
+    """The modules of :data:`HEAVY` (and their submodules) in ``sys.modules`` after running ``code`` afresh."""
+    report = f"import json, sys\nprint(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in {HEAVY!r})))"
+    done = subprocess.run([sys.executable, "-c", f"{code}\n{report}"], capture_output=True, text=True, cwd=ROOT,
+                          timeout=120, check=True)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def test_import_popocp_loads_no_numerics():
+    assert loaded_by("import popocp\npopocp.__version__, dir(popocp)") == []
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["solve", "--help"], ["platoon", "--help"]], ids=" ".join)
+def test_the_command_line_help_loads_no_numerics(argv):
+    code = (f"from popocp.cli import main\ntry:\n    main({argv!r})\nexcept SystemExit as done:\n"
+            "    assert done.code == 0, done.code")
+    assert loaded_by(code) == []
+
+
+@pytest.mark.parametrize("module", ["popocp.spec.problem", "popocp.spec.loading", "popocp.spec.validation",
+                                    "popocp.spec.expressions", "popocp.discretize.mol", "popocp.discretize.schemes"])
+def test_the_spec_layer_loads_no_numerics(module):
+    assert loaded_by(f"import {module}") == []
+
+
+def test_a_spec_loads_without_numerics_and_discretising_it_loads_scipy_but_not_casadi():
+    load = "import popocp\nproblem = popocp.load('problems/milutinovic_lima_2006.yaml')"
+    assert loaded_by(load) == []
+    discretise = f"{load}\nfrom popocp.discretize.operators import GeneratorFamily\n" \
+                 "family = GeneratorFamily.build(problem.discretize(), 0.01)"
+    discretised = loaded_by(discretise)
+    assert "scipy.sparse" in discretised and not any(m.startswith(("casadi", "matplotlib")) for m in discretised)
+    transcribed = loaded_by(f"{discretise}\nfrom popocp.discretize.operators import casadi_interval_map\n"
+                            "casadi_interval_map(family, 1)")
+    assert "casadi" in transcribed
+
+
+def test_import_popocp_takes_less_than_the_budget():
+    done = subprocess.run([sys.executable, "-X", "importtime", "-c", "import popocp"], capture_output=True, text=True,
+                          cwd=ROOT, timeout=120, check=True)
+    cumulative = [int(m.group(1)) for m in re.finditer(r"^import time:\s+\d+ \|\s+(\d+) \| popocp$", done.stderr,
+                                                         re.MULTILINE)]
+    assert len(cumulative) == 1, done.stderr[-2000:]
+    assert cumulative[0] < IMPORT_SECONDS * 1e6, f"import popocp took {cumulative[0] / 1e6:.3f} s"

@@ -18,6 +18,9 @@ velocity at the face centre (seen from either side where the field jumps,
 :func:`popocp.discretize.schemes.transport_matrix`), so the scheme is
 conservative and, for fields that vary in the transverse direction,
 second-order accurate.
+
+scipy.sparse is imported by the methods that assemble the transport, so that
+importing this module (as the spec layer does) does not load it.
 """
 
 from __future__ import annotations
@@ -25,13 +28,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
 
 from popocp.discretize.grid import Grid, PlaneGrid
 from popocp.discretize.schemes import SCHEMES, transport_matrix
 from popocp.model import PopulationModel
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 #: RK4 steps are chosen so that (max|v|/dx + max exit rate) * dt stays below this.
 DEFAULT_COURANT = 0.8
@@ -51,10 +57,14 @@ class Discretization:
     @cached_property
     def transport(self) -> sp.csr_matrix:
         """The transport part of ``A_0``: block-diagonal, one block per state (size N*M)."""
+        import scipy.sparse as sp
+
         return sp.block_diag([self._transport(velocity) for velocity in self.model.velocities], format="csr")
 
     def _transport(self, velocity: tuple) -> sp.csr_matrix:
         """Transport matrix of one state: the sum of the line transports along every axis."""
+        import scipy.sparse as sp
+
         scheme = SCHEMES[self.scheme_name]
         sides = self.face_velocities(velocity)  # per axis: (just left of / below every face, just right / above)
         if self.grid.dimension == 1:

@@ -17,15 +17,19 @@ in its first cell; reconstructing a face value across that pile would drain
 the cells upstream of it below zero.
 
 A scheme is one :class:`Scheme` entry in :data:`SCHEMES`; adding one is
-adding its stencil.
+adding its stencil. scipy.sparse is imported by :func:`transport_matrix`
+only, so that the spec layer can check scheme names without loading it.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 
 @dataclass(frozen=True)
@@ -102,6 +106,8 @@ def transport_matrix(face_velocity: np.ndarray, dx: float, scheme: Scheme,
         ``(cells, cells)`` matrix; its columns sum to zero except for the
         cells next to an outflow boundary face, whose sums are negative.
     """
+    import scipy.sparse as sp
+
     left = np.asarray(face_velocity, dtype=float)
     right = left if velocity_right is None else np.asarray(velocity_right, dtype=float)
     cells = left.size - 1

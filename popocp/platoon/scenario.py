@@ -19,10 +19,9 @@ import math
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from scipy.interpolate import PchipInterpolator
 
 from popocp.spec.loading import apply_overrides
 from popocp.platoon import tasks as task_functions
@@ -30,6 +29,9 @@ from popocp.platoon.pinv import METHODS
 from popocp.platoon.priority import FORMS
 from popocp.platoon.vehicles import CONTROLLERS, Controller, Holonomic, Kanayama, LookAhead
 from popocp.spec.validation import failure, package_schema, read_input, validate
+
+if TYPE_CHECKING:
+    from scipy.interpolate import PchipInterpolator
 
 #: Default priority of each task kind (1 is the highest).
 DEFAULT_PRIORITY = {"obstacle_avoidance": 1, "vehicle_avoidance": 1, "barycenter": 2, "variance": 3, "formation": 3}
@@ -75,8 +77,12 @@ class Waypoints:
     _spline: PchipInterpolator | None = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        smooth = self.interpolation == "smooth" and len(self.times) > 1
-        object.__setattr__(self, "_spline", PchipInterpolator(self.times, self.values, axis=0) if smooth else None)
+        spline = None
+        if self.interpolation == "smooth" and len(self.times) > 1:
+            from scipy.interpolate import PchipInterpolator  # only here: `popocp --help` imports this module
+
+            spline = PchipInterpolator(self.times, self.values, axis=0)
+        object.__setattr__(self, "_spline", spline)
 
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """The value and its rate at time ``t``."""
