@@ -46,32 +46,19 @@ class Scheme:
         ``j`` to ``j + 1``; the mirror image is used for the opposite sign.
     order
         Formal order of accuracy for smooth solutions.
-    description
-        One line for ``--help`` and docs.
     """
 
     name: str
     stencil: dict[int, float]
     order: int
-    description: str
 
 
 SCHEMES: dict[str, Scheme] = {
     scheme.name: scheme
     for scheme in (
-        Scheme("upwind1", {0: 1.0}, 1, "first-order upwind (diffusive: error ≈ |v| dx / 2)"),
-        Scheme(
-            "upwind3",
-            {-1: -1.0 / 6.0, 0: 5.0 / 6.0, 1: 2.0 / 6.0},
-            3,
-            "third-order upwind-biased (κ = 1/3)",
-        ),
-        Scheme(
-            "upwind5",
-            {-2: 2.0 / 60.0, -1: -13.0 / 60.0, 0: 47.0 / 60.0, 1: 27.0 / 60.0, 2: -3.0 / 60.0},
-            5,
-            "fifth-order upwind-biased",
-        ),
+        Scheme("upwind1", {0: 1.0}, 1),  # first-order upwind (diffusive: error ≈ |v| dx / 2)
+        Scheme("upwind3", {-1: -1.0 / 6.0, 0: 5.0 / 6.0, 1: 2.0 / 6.0}, 3),  # third-order upwind-biased (κ = 1/3)
+        Scheme("upwind5", {-2: 2.0 / 60.0, -1: -13.0 / 60.0, 0: 47.0 / 60.0, 1: 27.0 / 60.0, 2: -3.0 / 60.0}, 5),
     )
 }
 

@@ -27,9 +27,6 @@ from typing import Protocol
 
 import numpy as np
 
-KINDS = ("holonomic", "unicycle")
-"""Vehicle kinds."""
-
 CONTROLLERS = {"holonomic": ("proportional",), "unicycle": ("lookahead", "kanayama")}
 """Tracking controllers available for each vehicle kind."""
 
