@@ -1,10 +1,10 @@
-"""The notebooks run top to bottom, are stored clean, use only the public API; ``Result.animate`` works."""
+"""The notebooks run top to bottom, are stored clean, use only ``popocp.__all__``; ``Result.animate`` works."""
 
 from __future__ import annotations
 
+import ast
 import gc
 import io
-import re
 
 import nbformat
 import numpy as np
@@ -27,17 +27,30 @@ EXPECTED = [
     "07_a_population_in_the_plane.ipynb",
 ]
 
-#: Private names of popocp: ``from popocp.x import _y`` (also inside a parenthesised or comma list),
-#: ``import popocp._x`` and attribute access such as ``popocp.x._y``.
-PRIVATE_IMPORT = re.compile(r"^\s*from\s+popocp(?:\.\w+)*\s+import\s+(?:\((?P<paren>[^)]*)\)|(?P<line>[^#\n]*))",
-                            re.MULTILINE)
-PRIVATE_ATTRIBUTE = re.compile(r"\bpopocp(?:\.\w+)*\._")
-
-
-def imported_names(match: re.Match) -> list[str]:
-    text = match.group("paren") if match.group("paren") is not None else match.group("line")
-    text = re.sub(r"#[^\n]*", "", text)
-    return [n.split(" as ")[0].strip() for n in text.replace("\n", ",").split(",") if n.strip()]
+def public_api_violations(source: str) -> list[str]:
+    """What in ``source`` goes past the public API: ``import popocp.x``, ``from popocp.x import y``,
+    ``from popocp import z`` or ``popocp.z`` with ``z`` not in ``popocp.__all__`` (also under an alias)."""
+    public = set(popocp.__all__)
+    aliases = set()
+    problems = []
+    tree = ast.parse(source)
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name == "popocp":
+                    aliases.add(alias.asname or "popocp")
+                elif alias.name.startswith("popocp."):
+                    problems.append(f"import {alias.name}")
+        elif isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "popocp":
+            if node.module != "popocp" or node.level:
+                problems.append(f"from {node.module} import ...")
+            else:
+                problems += [f"from popocp import {a.name}" for a in node.names if a.name not in public]
+    for node in ast.walk(tree):
+        if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in aliases
+                and node.attr not in public):
+            problems.append(f"{node.value.id}.{node.attr}")
+    return problems
 
 
 def code_cells(path):
@@ -61,20 +74,18 @@ def test_notebook_is_stored_without_outputs(path):
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
 def test_notebook_uses_only_the_public_api(path):
     for cell in code_cells(path):
-        source = cell.source
-        assert not PRIVATE_ATTRIBUTE.search(source), f"{path.name}: private attribute in\n{source}"
-        for match in PRIVATE_IMPORT.finditer(source):
-            names = imported_names(match)
-            assert not any(n.startswith("_") for n in names), f"{path.name}: private import in\n{source}"
+        assert not public_api_violations(cell.source), f"{path.name}: beyond popocp.__all__ in\n{cell.source}"
 
 
-def test_the_public_api_pattern_catches_private_names():
-    assert PRIVATE_ATTRIBUTE.search("popocp.solve._solver(problem)")
-    assert PRIVATE_ATTRIBUTE.search("import popocp._private")
-    assert "_advance" in imported_names(PRIVATE_IMPORT.search("from popocp.analysis.agents import simulate, _advance"))
-    assert "_advance" in imported_names(PRIVATE_IMPORT.search("from popocp.analysis.agents import (\n    simulate,\n    _advance,\n)"))
-    assert imported_names(PRIVATE_IMPORT.search("from popocp.optimize.solve import evaluate as ev  # x")) == ["evaluate"]
-    assert not PRIVATE_ATTRIBUTE.search("popocp.solve(problem)")
+def test_the_public_api_check_catches_internal_names():
+    assert public_api_violations("import popocp.io") == ["import popocp.io"]
+    assert public_api_violations("import popocp\nimport popocp.plotting.figures as f") == ["import popocp.plotting.figures"]
+    assert public_api_violations("from popocp.optimize.solve import evaluate") == ["from popocp.optimize.solve import ..."]
+    assert public_api_violations("from popocp import solve, _PUBLIC") == ["from popocp import _PUBLIC"]
+    assert public_api_violations("import popocp\npopocp.io.read_controls_csv(p)") == ["popocp.io"]
+    assert public_api_violations("import popocp as pp\npp.solve(pp.load(s)).plot_controls()\npp.optimize") == ["pp.optimize"]
+    assert public_api_violations("import popocp\nr = popocp.solve(popocp.load(s))\nr.problem.discretization.cells") == []
+    assert public_api_violations("import popocp\npopocp.__version__") == []
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
