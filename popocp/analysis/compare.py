@@ -112,5 +112,17 @@ def _times(values: list[float]) -> str:
 
 
 def compare(problem: Problem, announce: Callable[[str], None] | None = None) -> Comparison:
-    """Solve by every registered method (direct and indirect) with the same grid, starts and settings."""
+    """Solve by every registered method (direct and indirect) with the same grid, starts and settings.
+
+    Parameters
+    ----------
+    problem
+        From :func:`popocp.load`.
+    announce
+        Called with a one-line message before each start (the CLI prints them).
+
+    Returns
+    -------
+    Comparison
+    """
     return Comparison(**{method: solve(problem, method, announce=announce) for method in METHODS})

@@ -37,7 +37,19 @@ class ConvergenceRow:
 
 
 def observed_order(values: Sequence[float]) -> list[float | None]:
-    """Observed order for every third value of a sequence on grids refined by 2."""
+    """Observed order for every third value of a sequence on grids refined by 2.
+
+    Parameters
+    ----------
+    values
+        J on grids with M, 2M, 4M, ... cells.
+
+    Returns
+    -------
+    list of float or None
+        ``p_i = log2(|J_{i-1} − J_{i-2}| / |J_i − J_{i-1}|)``; None for the first two values and wherever
+        a difference is zero or does not shrink.
+    """
     orders: list[float | None] = [None] * len(values)
     for i in range(2, len(values)):
         coarse, middle = values[i - 1] - values[i - 2], values[i] - values[i - 1]
@@ -47,7 +59,20 @@ def observed_order(values: Sequence[float]) -> list[float | None]:
 
 
 def richardson(values: Sequence[float], order: float | None) -> float | None:
-    """Richardson extrapolation from the last two values with the given order."""
+    """Richardson extrapolation from the last two values with the given order.
+
+    Parameters
+    ----------
+    values
+        J on grids refined by 2.
+    order
+        The order p, e.g. the last of :func:`observed_order`.
+
+    Returns
+    -------
+    float or None
+        ``J_n + (J_n − J_{n-1}) / (2^p − 1)``; None without an order or with fewer than two values.
+    """
     if order is None or len(values) < 2:
         return None
     return values[-1] + (values[-1] - values[-2]) / (2.0**order - 1.0)

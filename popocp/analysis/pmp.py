@@ -242,6 +242,9 @@ def check(
         ``(K, N*M)`` dynamics multipliers on the problem's own grid (from a
         direct solve), compared with the adjoint when ``multipliers_source``
         is ``"ipopt"``.
+    multipliers_source
+        Where ``multipliers`` came from (:attr:`popocp.Result.multipliers_source`); only ``"ipopt"`` ones
+        are compared with the adjoint.
     options
         Grid and tolerances.
 

@@ -306,6 +306,19 @@ def load(path: str | Path, settings: Mapping[str, Any] | Iterable[str] = ()) -> 
 def build_problem(data: Any, source: str = "<spec>", lines: Mapping[tuple, int] | None = None) -> Problem:
     """Validate plain data (as parsed from YAML) and build a :class:`Problem`.
 
+    Parameters
+    ----------
+    data
+        The spec as plain dicts, lists, strings and numbers.
+    source
+        Where the data came from, named in error messages.
+    lines
+        Key path → line number in ``source``, for error messages.
+
+    Returns
+    -------
+    Problem
+
     Raises
     ------
     SpecError
