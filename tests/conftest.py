@@ -61,3 +61,27 @@ def extruded_problem(line: popocp.Problem) -> popocp.Problem:
                    {**second, "velocity": [second["velocity"], 0]}],
         "discretization": {**line.data["discretization"], "cells": [line.data["discretization"]["cells"], 7]},
     }, "plane.yaml")
+
+
+#: A Gaussian blob of mass 1 in [0, 4] × [0, 3] (the default initial density of :func:`plane_problem`).
+BLOB = "exp(-((x - 1.5)**2 + (y - 1.2)**2) / (2 * 0.09)) / (2 * pi * 0.09)"
+
+
+def plane_problem(**changes) -> popocp.Problem:
+    """Two states in [0, 4] × [0, 3]: a moves with (vx, vy), b stops; a→b at rate u, b→a at rate v."""
+    data = {
+        "name": "plane",
+        "domain": {"x": [0.0, 4.0], "y": [0.0, 3.0]},
+        "horizon": 1.0,
+        "intervals": changes.pop("intervals", 6),
+        "epsilon": 1e-4,
+        "states": [
+            {"name": "a", "velocity": changes.pop("velocity", [0.8, 0.4]), "initial": changes.pop("initial", BLOB)},
+            {"name": "b", "velocity": [0, 0], "weight": changes.pop("weight", "exp(-((x-2)**2 + (y-1.5)**2)/0.3)")},
+        ],
+        "controls": [{"name": "u", "min": 0, "max": 2, "guess": 0.5}, {"name": "v", "min": 0, "max": 1, "guess": 0.5}],
+        "transitions": [{"from": "a", "to": "b", "rate": "u"}, {"from": "b", "to": "a", "rate": "v"}],
+        "discretization": {"cells": changes.pop("cells", [16, 12]), "scheme": changes.pop("scheme", "upwind3")},
+    }
+    data.update(changes)
+    return popocp.build_problem(data, "plane.yaml")

@@ -14,8 +14,7 @@ from popocp.cli import main
 from popocp.io import write_controls_csv
 from popocp.optimize.solve import reduced_problem
 
-from .conftest import ROOT, extruded_problem, two_state_problem
-from .test_plane import plane_problem
+from .conftest import ROOT, extruded_problem, plane_problem, two_state_problem
 
 PLANE_GATHER = ROOT / "problems" / "plane_gather.yaml"
 SWIRL = ["sin(pi * x / 4) * cos(pi * y / 3)", "-0.75 * cos(pi * x / 4) * sin(pi * y / 3)"]  # v·n = 0 on ∂X

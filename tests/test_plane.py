@@ -12,29 +12,8 @@ from popocp.errors import SpecError
 from popocp.discretize.operators import casadi_interval_map
 from popocp.optimize.solve import reduced_problem
 
-from .conftest import extruded_problem, two_state_problem
-
-BLOB = "exp(-((x - 1.5)**2 + (y - 1.2)**2) / (2 * 0.09)) / (2 * pi * 0.09)"
-
-
-def plane_problem(**changes) -> popocp.Problem:
-    """Two states in [0, 4] × [0, 3]: a moves with (vx, vy), b stops; a→b at rate u, b→a at rate v."""
-    data = {
-        "name": "plane",
-        "domain": {"x": [0.0, 4.0], "y": [0.0, 3.0]},
-        "horizon": 1.0,
-        "intervals": changes.pop("intervals", 6),
-        "epsilon": 1e-4,
-        "states": [
-            {"name": "a", "velocity": changes.pop("velocity", [0.8, 0.4]), "initial": changes.pop("initial", BLOB)},
-            {"name": "b", "velocity": [0, 0], "weight": changes.pop("weight", "exp(-((x-2)**2 + (y-1.5)**2)/0.3)")},
-        ],
-        "controls": [{"name": "u", "min": 0, "max": 2, "guess": 0.5}, {"name": "v", "min": 0, "max": 1, "guess": 0.5}],
-        "transitions": [{"from": "a", "to": "b", "rate": "u"}, {"from": "b", "to": "a", "rate": "v"}],
-        "discretization": {"cells": changes.pop("cells", [16, 12]), "scheme": changes.pop("scheme", "upwind3")},
-    }
-    data.update(changes)
-    return popocp.build_problem(data, "plane.yaml")
+# plane_problem lives in conftest; test_figures_plane still imports it from here
+from .conftest import BLOB, extruded_problem, plane_problem, two_state_problem
 
 
 def pure_transport_error(cells: int) -> float:
