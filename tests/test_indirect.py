@@ -69,7 +69,10 @@ def test_cli_indirect_and_compare_write_their_files(tmp_path):
     assert summary["method"] == "indirect"
     history = (tmp_path / "ind" / "cost_history.csv").read_text().splitlines()
     assert history[0] == "iteration,J,J_eps" and len(history) == summary["iterations"] + 2
-    assert main(["compare", str(PAPER_SPEC), "-o", str(tmp_path / "cmp"), *settings]) in (0, 1)
+    # exit 0: both methods converge here (Ipopt: Solve_Succeeded; NCG: cost change below ftol); the exit code
+    # says nothing about agreement, and on 40 cells they reach different local optima (J^ε −0.042%)
+    assert main(["compare", str(PAPER_SPEC), "-o", str(tmp_path / "cmp"), *settings]) == 0
     comparison = json.loads((tmp_path / "cmp" / "compare.json").read_text())
+    assert comparison["direct"]["success"] and comparison["indirect"]["success"]
     assert {"direct", "indirect", "max_control_difference", "verdict"} <= set(comparison)
     assert (tmp_path / "cmp" / "compare.png").exists()

@@ -62,7 +62,11 @@ def test_result_values_are_consistent(small_solutions):
     assert result.J_eps == pytest.approx(result.J - problem.objective.epsilon * problem.interval * np.sum(result.controls**2))
     assert result.rho.shape == (2, problem.intervals + 1, problem.discretization.cells)
     assert result.fine_cells == 16 * problem.discretization.cells
-    assert result.J_fine == pytest.approx(result.J, rel=0.05)
+    assert result.J_fine == pytest.approx(evaluate(problem, result.controls, cells=result.fine_cells).J, rel=1e-14)
+    # J_fine against a twice finer reference (960 cells): 480 cells of upwind3 are 1.8e-6 relative off it
+    assert result.J_fine == pytest.approx(evaluate(problem, result.controls, cells=960).J, rel=1e-5)
+    # and J carries the 30-cell discretisation error, 1.224% low (the scheme smears the blob off the weight)
+    assert (result.J_fine - result.J) / result.J_fine == pytest.approx(0.012245, rel=1e-3)
 
 
 def test_cli_solve_writes_every_output_file(tmp_path):
@@ -94,7 +98,13 @@ def test_every_spec_solves_on_a_coarse_grid(spec):
     problem = popocp.load(spec, [*coarse, "multistart.shifts=[]", "multistart.random=0"])
     result = popocp.solve(problem)
     assert result.success, result.status
-    assert np.all(np.isfinite(result.controls))
+    lower, upper = problem.model.control_lower, problem.model.control_upper
+    assert np.all((lower <= result.controls) & (result.controls <= upper))
+    # the optimum improves on its start (J^ε of the spec's guess: 0.104 → 1.298, 0.185 → 2.298, 1.1e-5 → 0.0456)
+    assert result.J_eps > popocp.evaluate(problem, problem.default_guess()).J_eps
+    # and satisfies the minimum principle (an independent first-order check of the same grid)
+    report = popocp.check(result)
+    assert report.ok, report.verdict()
 
 
 @pytest.mark.slow
@@ -107,7 +117,12 @@ def test_paper_problem_default_settings_has_the_reported_structure():
     for name, u in (("u1", u1), ("u3", u3)):  # bang-bang: at most one intermediate interval per switch
         intermediate = (u > 1e-3) & (u < 2 - 1e-3)
         assert intermediate.sum() <= len(result.switching_times[name])
-    assert result.J_eps >= 1.3920 * 0.995 and result.J_fine >= 1.3920 * 0.995
+    # the README's table (run of the committed code, printed to six digits: ±5e-7, plus 5e-7 for the platform's
+    # round-off in Ipopt's last iterate): above the paper's 1.3920 and its schedule re-simulated (1.393920)
+    assert result.J_eps == pytest.approx(1.399538, abs=1e-6)
+    assert result.J_fine == pytest.approx(1.400247, abs=1e-6)
+    # README: u1 is 2 from t = 0 and switches off at 1.53 h, u3 switches on at 1.50 h (interval edges: 51·ΔT, 50·ΔT)
+    assert result.switching_times == {"u1": pytest.approx([1.53], abs=1e-9), "u2": [], "u3": pytest.approx([1.50], abs=1e-9)}
     assert len(result.switching_times["u3"]) == 1 and 1.4 < result.switching_times["u3"][0] < 1.8
     assert result.switching_times["u3"][0] < result.switching_times["u1"][-1]  # u3 turns on while u1 is still 2
 
