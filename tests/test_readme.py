@@ -1,9 +1,11 @@
-"""The README opens with the two commands; CI runs the second; the first really solves the paper's problem."""
+"""The README opens with the two commands; CI runs the second; the first, and the Python block, really run."""
 
 from __future__ import annotations
 
 import shlex
 from pathlib import Path
+
+import pytest
 
 from popocp.cli import main
 
@@ -43,3 +45,34 @@ def test_public_api_names_exist():
 
     missing = [name for name in popocp.__all__ if not hasattr(popocp, name)]
     assert not missing
+
+
+def readme_python_block() -> str:
+    text = (ROOT / "README.md").read_text()
+    blocks = text.split("```python\n")[1:]
+    assert len(blocks) == 1, "the README has one Python block"
+    return blocks[0].split("```", 1)[0]
+
+
+@pytest.mark.filterwarnings("ignore:Animation was deleted without rendering:UserWarning")
+def test_the_readme_python_block_runs_as_written(tmp_path, monkeypatch):
+    """Execute the block unchanged, in a directory where its relative paths resolve (runs/ goes to tmp_path)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    (tmp_path / "problems").symlink_to(ROOT / "problems", target_is_directory=True)
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {}
+    try:
+        exec(compile(readme_python_block(), "README.md", "exec"), namespace)
+    finally:
+        plt.close("all")
+    result, report, robots, comparison = (namespace[n] for n in ("result", "report", "robots", "comparison"))
+    assert result.success and result.problem.discretization.cells == 50
+    assert (tmp_path / "runs" / "paper" / "summary.json").exists()
+    assert report.ok, report.verdict()
+    assert robots.robots == 10**5
+    # compare re-solves the same problem by the direct method from the same single start: the same optimum
+    assert comparison.direct.J_eps == result.J_eps
