@@ -10,8 +10,7 @@ import pytest
 import popocp
 from popocp.plotting import figures
 
-from .conftest import two_state_problem
-from .test_plane import plane_problem
+from .conftest import plane_problem, two_state_problem
 
 
 @pytest.fixture(autouse=True)

@@ -12,8 +12,7 @@ import popocp
 from popocp.plotting import animation
 from popocp.plotting import figures as plots
 
-from .conftest import ROOT
-from .test_plane import plane_problem
+from .conftest import ROOT, plane_problem
 
 UNRENDERED = pytest.mark.filterwarnings("ignore:Animation was deleted without rendering:UserWarning")
 
