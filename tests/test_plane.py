@@ -12,7 +12,6 @@ from popocp.errors import SpecError
 from popocp.discretize.operators import casadi_interval_map
 from popocp.optimize.solve import reduced_problem
 
-# plane_problem lives in conftest; test_figures_plane still imports it from here
 from .conftest import BLOB, extruded_problem, plane_problem, two_state_problem
 
 
