@@ -139,6 +139,23 @@ def peer_cases(grids: list[int], shooting_cells: int) -> list[dict]:
     return rows
 
 
+def fatrop_cases(grids: list[int], spec_guess_cells: int) -> list[dict]:
+    """fatrop against Ipopt on the identical multiple-shooting NLP (``solver.name``), from the same starts: the
+    NCG presolve point on every grid, and the spec's guess (no presolve) where Ipopt's many iterations from it
+    stay affordable."""
+    rows = []
+    for cells in grids:
+        for presolve in ("ncg", "none") if cells <= spec_guess_cells else ("ncg",):
+            for solver in ("ipopt", "fatrop"):
+                settings = [*SINGLE, f"discretization.cells={cells}", "transcription.method=multiple_shooting",
+                            f"transcription.presolve={presolve}", f"solver.name={solver}"]
+                job = {"kind": "solve", "spec": SPEC, "method": "direct", "settings": settings}
+                start = "the NCG presolve point" if presolve == "ncg" else "the spec's guess"
+                rows.append({"case": f"fatrop, multiple shooting, {solver}, from {start}", "cells": cells,
+                             **run_job(job)})
+    return rows
+
+
 def profile_cases(cells: list[int]) -> list[dict]:
     """Breakdown of one direct solve (NCG presolve, then Ipopt) by where the time goes."""
     return [{"case": "profile, direct", "cells": m,
@@ -193,6 +210,10 @@ def targets(rows: list[dict], reference: float | None) -> list[str]:
         out.append(f"- Paper's problem, direct, end-to-end ≤ 5 s: {direct['wall_s']:.2f} s on {direct['cells']} cells "
                    f"(solve {direct['solve_s']:.2f} s): **{verdict}**; stretch ≤ 2 s: "
                    f"{'met' if direct['wall_s'] <= 2 else 'missed'}.")
+    if direct and "wall_s" in direct:
+        verdict = "met" if direct["wall_s"] <= 3 else f"missed by {direct['wall_s'] - 3:.1f} s"
+        out.append(f"- Restructuring target, `popocp solve` with one start end-to-end ≤ 3 s: "
+                   f"{direct['wall_s']:.2f} s: **{verdict}**.")
     multistart = by_case.get("paper, direct, spec multi-start (3 starts)")
     if multistart and "wall_s" in multistart:
         out.append(f"  The README's command runs the spec's three starts: {multistart['wall_s']:.2f} s end-to-end "
@@ -357,7 +378,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="one repeat, small grids (checks the script)")
     parser.add_argument("--report", action="store_true", help="only rewrite RESULTS.md from results.json")
-    parser.add_argument("--cases", default="profile,Monte Carlo,paper,scaling,options,peer,plane",
+    parser.add_argument("--cases", default="profile,Monte Carlo,paper,scaling,options,peer,fatrop,plane",
                         help="comma-separated case groups (default: all)")
     args = parser.parse_args()
     if args.report:
@@ -378,6 +399,7 @@ def main() -> None:
                                                          repeats)),
                        ("options", lambda: option_cases(50 if args.quick else 100, 20 if args.quick else 30)),
                        ("peer", lambda: peer_cases([20] if args.quick else [30, 50, 100], 20 if args.quick else 50)),
+                       ("fatrop", lambda: fatrop_cases([20] if args.quick else [30, 50], 20 if args.quick else 30)),
                        ("plane", lambda: plane_cases([8, 16] if args.quick else [16, 24, 32, 48, 64],
                                                      [8] if args.quick else [8, 16, 24, 32, 48, 64, 96]))):
         if name in cases:

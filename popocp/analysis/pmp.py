@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from popocp.optimize.reduced import ReducedProblem
+from popocp.optimize.registry import NLP_SOLVERS
 from popocp.optimize.result import Result, problem_and_controls
 from popocp.optimize.solve import reduced_problem
 from popocp.spec.problem import Problem
@@ -224,10 +225,10 @@ def check(
     multipliers
         ``(K, N*M)`` dynamics multipliers on the problem's own grid (from a
         direct solve), compared with the adjoint when ``multipliers_source``
-        is ``"ipopt"``.
+        names an NLP solver (``"ipopt"``, ``"fatrop"``).
     multipliers_source
-        Where ``multipliers`` came from (:attr:`popocp.Result.multipliers_source`); only ``"ipopt"`` ones
-        are compared with the adjoint.
+        Where ``multipliers`` came from (:attr:`popocp.Result.multipliers_source`); only an NLP solver's
+        are compared with the adjoint (a ``"discrete adjoint"`` is the adjoint).
     options
         Grid and tolerances.
 
@@ -258,12 +259,12 @@ def check(
     hamiltonian = _hamiltonian(sampled, controls, states, costates)
     J = sampled.objective.terminal_value(boundaries_states[-1])
     difference = None
-    if multipliers is not None and multipliers_source == "ipopt":
+    if multipliers is not None and multipliers_source in NLP_SOLVERS:
         adjoint = coarse.adjoint(controls)[1:]
         if multipliers.shape == adjoint.shape:  # else the spec's grid was changed after the solve
             difference = float(np.linalg.norm(multipliers + adjoint) / np.linalg.norm(adjoint))
         else:
-            multipliers_source = "ipopt (from another grid: not compared)"
+            multipliers_source = f"{multipliers_source} (from another grid: not compared)"
     return CheckReport(
         problem=problem,
         cells=sampled.discretization.grid.size,

@@ -35,6 +35,7 @@ TRANSCRIPTIONS: dict[str, str | type] = {
 #: ``solver.name`` → the NLP solver behind ``casadi.nlpsol`` and its defaults.
 NLP_SOLVERS: dict[str, str | type] = {
     "ipopt": "popocp.optimize.direct.base:Ipopt",
+    "fatrop": "popocp.optimize.direct.base:Fatrop",
 }
 
 

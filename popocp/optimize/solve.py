@@ -246,6 +246,10 @@ def _solver(problem: Problem, method: str, transcription: str | type[Transcripti
         return (lambda reduced, start: _timed(projected_ncg, reduced, start, ncg, progress)), "projected NCG"
     chosen = registry.transcription(transcription or problem.transcription.method)()
     nlp = registry.nlp_solver(problem.solver.name)
+    if nlp.needs_stages and not chosen.provides_stages:
+        raise SpecError(f"{nlp.label} needs the stage structure of an optimal control problem, which the "
+                        f"{chosen.name!r} transcription does not have (use transcription.method: multiple_shooting)",
+                        source=problem.source, path="solver.name")
     presolve = problem.transcription.presolve
     if presolve == "none":
         return (lambda reduced, start: _timed(chosen.solve, reduced, start, nlp, problem.solver.options, verbose),

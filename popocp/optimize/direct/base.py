@@ -19,6 +19,8 @@ class NLPSolver(Protocol):
     label: str
     #: The spec key where its options are usually given (named in errors).
     spec_key: str
+    #: The solver needs the NLP's optimal-control stage structure (a transcription that has one gives it).
+    needs_stages: bool
 
     def options(self, user: Mapping[str, Any], verbose: bool) -> dict[str, Any]:
         """``nlpsol`` options: popocp's defaults, then the user's (they win)."""
@@ -33,6 +35,8 @@ class Transcription(Protocol):
     """
 
     name: ClassVar[str]
+    #: Whether the NLP has the stage structure of an OCP (x_0 u_0 x_1 u_1 …) that a solver such as fatrop needs.
+    provides_stages: ClassVar[bool]
 
     def solve(self, problem: ReducedProblem, guess: np.ndarray, solver: NLPSolver, options: Mapping[str, Any],
               verbose: bool) -> Solution:
@@ -46,6 +50,7 @@ class Ipopt:
     name = "ipopt"
     label = "Ipopt"
     spec_key = "solver.ipopt"
+    needs_stages = False
 
     #: The tight tolerance lets the ε term of eq. (15) decide the controls on intervals where J does not
     #: depend on them.
@@ -59,6 +64,29 @@ class Ipopt:
         options = {**self.DEFAULTS, "print_level": 5 if verbose else 0, "sb": "yes",
                    **{key: _as_number(value) for key, value in user.items()}}
         return {"print_time": False, **{f"ipopt.{k}": v for k, v in options.items()}}
+
+
+class Fatrop:
+    """fatrop, the structure-exploiting interior-point OCP solver bundled with casadi (multiple shooting only).
+
+    It needs the stage sizes of the NLP (``structure_detection: manual``, given by the transcription) and
+    rejects some of Ipopt's options (``mu_strategy``, ``acceptable_tol``, …) when the solve starts.
+    ``expand`` stays off: expanding the RK4 map into SX made building the solver 7× slower.
+    """
+
+    name = "fatrop"
+    label = "fatrop"
+    spec_key = "solver.options"
+    needs_stages = True
+
+    #: As for Ipopt: the tight tolerance lets the ε term decide the controls where J does not depend on them.
+    DEFAULTS: ClassVar[dict[str, Any]] = {"tol": 1e-10, "max_iter": 500}
+
+    def options(self, user: Mapping[str, Any], verbose: bool) -> dict[str, Any]:
+        """nlpsol options: defaults, then the user's fatrop options (they win)."""
+        options = {**self.DEFAULTS, "print_level": 5 if verbose else 0,
+                   **{key: _as_number(value) for key, value in user.items()}}
+        return {"print_time": False, "expand": False, "fatrop": options}
 
 
 def _as_number(value: Any) -> Any:
@@ -88,8 +116,27 @@ def make_solver(name: str, solver: NLPSolver, nlp: dict, options: dict) -> Any:
         raise SpecError(f"{solver.label} rejected the options: {reason}", path=solver.spec_key) from None
 
 
+def run_solver(nlpsol: Any, solver: NLPSolver, **inputs: Any) -> dict:
+    """Call a built nlpsol; an option the solver rejects only now (fatrop does) becomes a :class:`SpecError`."""
+    try:
+        return nlpsol(**inputs)
+    except RuntimeError as error:
+        reason = next((line.strip() for line in str(error).splitlines() if "option not supported" in line), None)
+        if reason is None:
+            raise
+        raise SpecError(f"{solver.label} rejected the options: {reason.split(': ', 1)[-1]}",
+                        path=solver.spec_key) from None
+
+
 def summarise(solver: Any) -> tuple[str, bool, int, dict[str, Any]]:
-    """``(status, success, iterations, stats)`` of a finished nlpsol."""
+    """``(status, success, iterations, stats)`` of a finished nlpsol.
+
+    The status is the solver's own text (Ipopt's ``return_status``; for fatrop, whose own status is a number,
+    casadi's ``unified_return_status``).
+    """
     stats = solver.stats()
     keep = {k: v for k, v in stats.items() if isinstance(v, (int, float, str, bool))}
-    return str(stats["return_status"]), bool(stats["success"]), int(stats["iter_count"]), keep
+    status = stats["return_status"]
+    if not isinstance(status, str):
+        status = f"{stats.get('unified_return_status', 'SOLVER_RET_UNKNOWN')} (return code {status})"
+    return status, bool(stats["success"]), int(stats["iter_count"]), keep

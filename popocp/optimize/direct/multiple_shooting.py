@@ -9,7 +9,7 @@ import casadi as ca
 import numpy as np
 
 from popocp.discretize.operators import casadi_interval_map
-from popocp.optimize.direct.base import NLPSolver, make_solver, summarise
+from popocp.optimize.direct.base import NLPSolver, make_solver, run_solver, summarise
 from popocp.optimize.reduced import ReducedProblem
 from popocp.optimize.solution import Solution
 
@@ -20,9 +20,18 @@ MUMPS_ORDERING = 5
 
 
 class MultipleShooting:
-    """``min −J^ε`` over ``(u_k, ρ_{k+1})`` subject to ``ρ_{k+1} = Φ(ρ_k, u_k)``."""
+    """``min −J^ε`` over ``(u_k, ρ_{k+1})`` subject to ``ρ_{k+1} = Φ(ρ_k, u_k)``.
+
+    The variables are ordered per interval as ``(u_k, ρ_{k+1})``, which is the
+    stage order ``x_0 u_0 x_1 u_1 … x_K`` of an OCP solver such as fatrop with an
+    empty stage-0 state (``ρ_0`` is data). For such a solver the stage sizes are
+    given by hand, and the gap constraints are written ``ρ_{k+1} − Φ(ρ_k, u_k)``
+    (the sign fatrop's interface checks); the multipliers are returned in
+    Ipopt's convention for ``g_k = Φ(ρ_k, u_k) − ρ_{k+1}`` either way.
+    """
 
     name = "multiple_shooting"
+    provides_stages = True
 
     def solve(self, problem: ReducedProblem, guess: np.ndarray, solver: NLPSolver, options: Mapping[str, Any],
               verbose: bool) -> Solution:
@@ -37,14 +46,20 @@ class MultipleShooting:
         objective = -problem.objective.casadi(states[:, -1], controls)
         nlp_options = solver.options({"mumps_pivot_order": MUMPS_ORDERING, **options} if solver.name == "ipopt"
                                      else options, verbose)
+        sign = 1.0
+        if solver.needs_stages:  # x_{k+1} − F(x_k, u_k) = 0: the negated defects, and negated multipliers
+            sign = -1.0
+            nlp_options.update(structure_detection="manual", N=intervals, nx=[0] + [size] * intervals,
+                               nu=[n_controls] * intervals + [0], ng=[0] * (intervals + 1))
         nlpsol = make_solver("popocp_multiple_shooting", solver,
-                             {"x": ca.vec(variables), "f": objective, "g": ca.vec(defects)}, nlp_options)
+                             {"x": ca.vec(variables), "f": objective, "g": sign * ca.vec(defects)}, nlp_options)
         lower = np.vstack([np.tile(disc.model.control_lower[:, None], intervals), np.full((size, intervals), -np.inf)])
         upper = np.vstack([np.tile(disc.model.control_upper[:, None], intervals), np.full((size, intervals), np.inf)])
         start = np.vstack([guess.T, problem.forward(guess)[1:].T])
-        solution = nlpsol(x0=start.T.ravel(), lbx=lower.T.ravel(), ubx=upper.T.ravel(), lbg=0, ubg=0)
+        solution = run_solver(nlpsol, solver, x0=start.T.ravel(), lbx=lower.T.ravel(), ubx=upper.T.ravel(), lbg=0,
+                              ubg=0)
         optimum = np.asarray(solution["x"]).reshape(intervals, n_controls + size)
         result_controls = np.clip(optimum[:, :n_controls], disc.model.control_lower, disc.model.control_upper)
-        multipliers = np.asarray(solution["lam_g"]).reshape(intervals, size)
+        multipliers = sign * np.asarray(solution["lam_g"]).reshape(intervals, size)
         status, success, iterations, stats = summarise(nlpsol)
-        return Solution(result_controls, status, success, iterations, multipliers, "ipopt", stats)
+        return Solution(result_controls, status, success, iterations, multipliers, solver.name, stats)

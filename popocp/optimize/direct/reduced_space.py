@@ -8,7 +8,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from popocp.optimize.direct.base import NLPSolver, make_solver, summarise
+from popocp.optimize.direct.base import NLPSolver, make_solver, run_solver, summarise
 from popocp.optimize.reduced import LastPoint, ReducedProblem
 from popocp.optimize.solution import Solution
 
@@ -48,6 +48,7 @@ class ReducedSpace:
     """Ipopt on ``min −J^ε(u)`` over the control box; derivatives from the discrete adjoint."""
 
     name = "reduced"
+    provides_stages = False
 
     def solve(self, problem: ReducedProblem, guess: np.ndarray, solver: NLPSolver, options: Mapping[str, Any],
               verbose: bool) -> Solution:
@@ -88,7 +89,8 @@ class ReducedSpace:
         nlpsol = make_solver("popocp_reduced", solver, {"x": x, "f": objective(x)}, nlp_options)
         lower = np.broadcast_to(problem.discretization.model.control_lower, shape).ravel()
         upper = np.broadcast_to(problem.discretization.model.control_upper, shape).ravel()
-        solution = nlpsol(x0=np.clip(guess, lower.reshape(shape), upper.reshape(shape)).ravel(), lbx=lower, ubx=upper)
+        solution = run_solver(nlpsol, solver, x0=np.clip(guess, lower.reshape(shape), upper.reshape(shape)).ravel(),
+                              lbx=lower, ubx=upper)
         controls = np.clip(np.asarray(solution["x"]).reshape(shape), lower.reshape(shape), upper.reshape(shape))
         status, success, iterations, stats = summarise(nlpsol)
         multipliers = -problem.adjoint(controls)[1:]
