@@ -16,3 +16,25 @@ class SpecError(ValueError):
         self.reason = message
         where = source if line is None else f"{source}:{line}"
         super().__init__(f"{where}: {path}: {message}" if path else f"{where}: {message}")
+
+
+QUOTE_LENGTH = 80
+"""Most characters of user text quoted in a message; longer text is cut with an ellipsis."""
+
+
+def shorten(text: str, limit: int = QUOTE_LENGTH) -> str:
+    """``text`` cut to ``limit`` characters, the last one ``…``, so that a message stays short.
+
+    >>> shorten("abcdef", 4)
+    'abc…'
+    """
+    return text if len(text) <= limit else text[:limit - 1] + "…"
+
+
+def quote(value: object, limit: int = QUOTE_LENGTH) -> str:
+    """``repr(value)`` (one line) cut by :func:`shorten`: how a message quotes user text.
+
+    >>> quote("x" * 100, 10)
+    "'xxxxxxxx…"
+    """
+    return shorten(repr(value), limit)

@@ -9,7 +9,8 @@ from typing import Any
 
 import yaml
 
-from popocp.errors import SpecError
+from popocp.errors import QUOTE_LENGTH, SpecError, quote
+from popocp.spec.limits import MAX_NESTING
 
 Path_ = tuple[str | int, ...]
 
@@ -17,14 +18,24 @@ _OVERRIDE_TOKEN = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)|\[(\d+)\]")
 _PLAIN_KEY = re.compile(r"[^\s.\[\]'\"]+")
 
 
+class _Loader(yaml.SafeLoader):
+    """PyYAML's safe loader that also reads ``1e-6`` and ``2E5`` as floats (YAML 1.1 needs a dot and a signed exponent)."""
+
+
+_Loader.add_implicit_resolver("tag:yaml.org,2002:float",
+                              re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+                              list("-+0123456789."))
+
+
 def format_path(path: Iterable[str | int]) -> str:
-    """``("states", 2, "initial")`` → ``"states[2].initial"``."""
+    """``("states", 2, "initial")`` → ``"states[2].initial"``; odd or long keys are quoted and cut."""
     out = ""
     for part in path:
         if isinstance(part, int):
             out += f"[{part}]"
-        elif not (isinstance(part, str) and _PLAIN_KEY.fullmatch(part) and part.isprintable()):
-            out += f"[{part!r}]"  # keeps the message on one line (keys with newlines, dots, ...)
+        elif not (isinstance(part, str) and _PLAIN_KEY.fullmatch(part) and part.isprintable()
+                  and len(part) <= QUOTE_LENGTH):
+            out += f"[{quote(part)}]"  # keeps the message on one line (keys with newlines, dots, ...)
         else:
             out += f".{part}" if out else part
     return out
@@ -33,14 +44,24 @@ def format_path(path: Iterable[str | int]) -> str:
 def read_yaml(text: str, source: str) -> tuple[Any, dict[Path_, int]]:
     """Parse YAML text and map every key path to its 1-based line.
 
+    Numbers with an exponent and no dot (``1e-6``) are floats. Anchors and
+    aliases are refused (a spec never needs them, and aliases can expand a
+    few bytes into gigabytes), and so is nesting deeper than
+    :data:`~popocp.spec.limits.MAX_NESTING`; both before the document is built.
+
     Raises
     ------
     SpecError
-        On a YAML syntax error or a duplicate key.
+        On a YAML syntax error, an anchor or alias, too deep nesting, or a duplicate key.
     """
     try:
-        root = yaml.compose(text, Loader=yaml.SafeLoader)
-        data = yaml.safe_load(text)
+        _check_events(text, source)
+        loader = _Loader(text)
+        try:
+            root = loader.get_single_node()
+            data = None if root is None else loader.construct_document(root)
+        finally:
+            loader.dispose()
         lines: dict[Path_, int] = {}
         if root is not None:
             _record_lines(root, (), lines, source)
@@ -50,11 +71,26 @@ def read_yaml(text: str, source: str) -> tuple[Any, dict[Path_, int]]:
         raise SpecError(f"invalid YAML: {problem}", source=source, line=None if mark is None else mark.line + 1) from None
     except SpecError:
         raise
-    except RecursionError:
-        raise SpecError("invalid YAML: nested too deeply", source=source) from None
     except ValueError as error:  # e.g. an integer with more than 4300 digits
         raise SpecError(f"invalid YAML: {str(error).split(';')[0]}", source=source) from None
     return data, lines
+
+
+def _check_events(text: str, source: str) -> None:
+    """Refuse anchors, aliases and nesting deeper than MAX_NESTING while parsing (PyYAML's parser is iterative)."""
+    depth = 0
+    for event in yaml.parse(text, Loader=_Loader):
+        line = event.start_mark.line + 1
+        if isinstance(event, yaml.AliasEvent) or getattr(event, "anchor", None) is not None:
+            raise SpecError("YAML anchors and aliases (&name, *name) are not allowed (write the value out)",
+                            source=source, line=line)
+        if isinstance(event, yaml.CollectionStartEvent):
+            depth += 1
+            if depth > MAX_NESTING:
+                raise SpecError(f"invalid YAML: nested too deeply (at most {MAX_NESTING} levels)",
+                                source=source, line=line)
+        elif isinstance(event, yaml.CollectionEndEvent):
+            depth -= 1
 
 
 def _record_lines(node: yaml.Node, path: Path_, lines: dict[Path_, int], source: str) -> None:
@@ -77,16 +113,25 @@ def apply_overrides(data: dict, overrides: Mapping[str, Any] | Iterable[str]) ->
     """Return a copy of ``data`` with ``key.path=value`` settings applied.
 
     ``overrides`` is either a mapping ``{"discretization.cells": 200}`` or
-    strings ``"discretization.cells=200"`` (values parsed as YAML scalars).
-    List items are addressed as ``controls[0].max``.
+    strings ``"discretization.cells=200"`` (values parsed as YAML, as in a
+    spec file: see :func:`read_yaml`). List items are addressed as
+    ``controls[0].max``; a key has at most
+    :data:`~popocp.spec.limits.MAX_NESTING` parts.
+
+    Raises
+    ------
+    SpecError
+        For a key that cannot be parsed or names no item, or a value that is not valid YAML.
     """
     data = copy.deepcopy(data)  # YAML data may hold dates etc. that JSON cannot
     items = overrides.items() if isinstance(overrides, Mapping) else (_split_override(o) for o in overrides)
     for key, value in items:
         tokens = [int(index) if index else name for name, index in _OVERRIDE_TOKEN.findall(key)]
         if not tokens or format_path(tokens) != key.replace(" ", ""):
-            raise SpecError(f"cannot parse setting {key!r} (expected e.g. discretization.cells or controls[0].max)",
+            raise SpecError(f"cannot parse setting {quote(key)} (expected e.g. discretization.cells or controls[0].max)",
                             source="--set")
+        if len(tokens) > MAX_NESTING:
+            raise SpecError(f"setting {quote(key)} is nested too deeply (at most {MAX_NESTING} parts)", source="--set")
         target: Any = data
         for depth, token in enumerate(tokens[:-1]):
             try:
@@ -106,8 +151,8 @@ def apply_overrides(data: dict, overrides: Mapping[str, Any] | Iterable[str]) ->
 def _split_override(text: str) -> tuple[str, Any]:
     key, sep, value = text.partition("=")
     if not sep:
-        raise SpecError(f"setting {text!r} has no '=' (expected key.path=value)", source="--set")
+        raise SpecError(f"setting {quote(text)} has no '=' (expected key.path=value)", source="--set")
     try:
-        return key.strip(), yaml.safe_load(value)
-    except yaml.YAMLError:
-        raise SpecError(f"cannot parse the value of {key.strip()!r}", source="--set") from None
+        return key.strip(), read_yaml(value, "--set")[0]
+    except SpecError as error:
+        raise SpecError(f"cannot parse the value of {quote(key.strip())}: {error.reason}", source="--set") from None

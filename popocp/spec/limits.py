@@ -1,0 +1,74 @@
+"""Size limits of the inputs: a spec, a scenario, a controls CSV, a result directory, the command line.
+
+Every size that an input chooses is checked against one of these before anything of that size is
+allocated or run, so that a few bytes of input can neither ask for gigabytes nor run for days; a
+value beyond a limit is bad input (a :class:`popocp.errors.SpecError`, exit code 2). The limits are
+far above every shipped problem (the paper's problem: 100 intervals, 3 states, 128 cells, 2048
+fine cells, 800 RK4 steps per sweep on the fine grid).
+"""
+
+from __future__ import annotations
+
+MAX_INPUT_BYTES = 1_000_000
+"""Largest spec or platoon scenario file, in bytes."""
+
+MAX_CSV_BYTES = 10_000_000
+"""Largest controls CSV, in bytes (``initial_guess.controls_csv``, ``--guess``, ``--controls``, ``controls.csv``)."""
+
+MAX_RESULT_FILE_BYTES = 100_000_000
+"""Largest ``summary.json`` or ``spec.yaml`` read from a result directory, and largest uncompressed
+array of its ``density.npz``, in bytes."""
+
+MAX_NESTING = 16
+"""Deepest nesting of mappings and lists in a YAML input or a ``--set`` key or value (a spec needs 4)."""
+
+MAX_INTERVALS = 10_000
+"""Most control intervals K (``intervals``)."""
+
+MAX_STATES = 100
+"""Most discrete states N (``states``)."""
+
+MAX_CONTROLS = 100
+"""Most controls C (``controls``)."""
+
+MAX_TRANSITIONS = 10_000
+"""Most transitions (``transitions``)."""
+
+MAX_CONTROL_VALUES = 10_000
+"""Most unknowns K·C of the optimisation (the reduced Hessian is a dense (K·C)² matrix: 800 MB at the limit)."""
+
+MAX_CELLS = 1_000_000
+"""Most cells of any grid, per axis and in all (``discretization.cells``, the fine grid of
+``discretization.fine_factor``, ``check --cells``, ``convergence --cells``)."""
+
+MAX_STATE_VALUES = 100_000_000
+"""Most numbers of one stored trajectory: (K + 1)·N·M on the spec's grid and on the fine grid
+(800 MB at the limit), (K·n + 1)·N·M for the checker, which keeps every RK4 step."""
+
+MAX_RK4_STEPS = 1_000_000
+"""Most RK4 steps K·n of one sweep over the horizon, n the steps per interval
+(``transcription.steps_per_interval``, or chosen from the speeds, cells and rates)."""
+
+MAX_STARTS = 100
+"""Most starts of a solve: 1 + ``multistart.random`` + the number of ``multistart.shifts``."""
+
+MAX_ROBOTS = 10_000_000
+"""Most robots of ``popocp simulate --robots`` (about 300 MB at the limit)."""
+
+MAX_ROBOT_STEPS = 10_000_000_000
+"""Most robot-steps of ``popocp simulate`` with position-dependent velocities: robots × K·⌈ΔT/dt⌉, where
+K·⌈ΔT/dt⌉ is also at most :data:`MAX_RK4_STEPS`."""
+
+MAX_COORDINATE = 1e9
+"""Largest |end| of ``domain.x`` and ``domain.y``."""
+
+MIN_RELATIVE_LENGTH = 1e-9
+"""Smallest length of a domain axis relative to its largest |end| (so that a million cells have distinct edges)."""
+
+MAX_MAGNITUDE = 1e100
+"""Largest |value| of a density, weight or velocity, sampled on the domain and on every grid (cell averages,
+functional weights, face velocities), so that sums and products of them stay finite."""
+
+MAX_PLATOON_STEPS = 1_000_000
+"""Most time steps ``duration / dt`` of a platoon scenario."""
+
