@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import stat
 import tempfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -11,7 +13,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from popocp.errors import SpecError
+from popocp.errors import QUOTE_LENGTH, SpecError, shorten
+from popocp.spec.limits import MAX_CSV_BYTES
 
 if TYPE_CHECKING:
     from popocp.spec.problem import Problem
@@ -24,13 +27,57 @@ def read_error(error: OSError | ValueError) -> str:
     return (error.strerror if isinstance(error, OSError) else None) or str(error).splitlines()[0]
 
 
-def write_atomic(path: Path, data: bytes | str) -> None:
-    """Write a file so that readers see either the old or the complete new content."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    payload = data.encode() if isinstance(data, str) else data
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+def read_bounded(path: str | Path, limit: int, what: str) -> bytes:
+    """The bytes of a regular file of at most ``limit`` bytes (never a device, a FIFO or a directory).
+
+    Raises
+    ------
+    SpecError
+        ``FILE: cannot read <what>: <why>`` if the file cannot be opened, is not
+        a regular file or is larger than ``limit``.
+    """
+    source = str(path)
     try:
+        with open(path, "rb") as handle:
+            if not stat.S_ISREG(os.fstat(handle.fileno()).st_mode):
+                raise SpecError(f"cannot read {what}: not a regular file", source=source)
+            data = handle.read(limit + 1)
+    except (OSError, ValueError) as error:  # ValueError: a NUL in the path
+        raise SpecError(f"cannot read {what}: {read_error(error)}", source=source) from None
+    if len(data) > limit:
+        raise SpecError(f"cannot read {what}: larger than {limit:,} bytes (the limit)", source=source)
+    return data
+
+
+def read_text(path: str | Path, limit: int, what: str) -> str:
+    """A UTF-8 text file (a leading byte-order mark is dropped) read with :func:`read_bounded`.
+
+    Raises
+    ------
+    SpecError
+        As :func:`read_bounded`, or if the file is not UTF-8.
+    """
+    try:
+        return read_bounded(path, limit, what).decode("utf-8-sig")
+    except UnicodeDecodeError as error:
+        raise SpecError(f"cannot read {what}: {read_error(error)}", source=str(path)) from None
+
+
+def write_atomic(path: Path, data: bytes | str) -> None:
+    """Write a file so that readers see either the old or the complete new content.
+
+    Raises
+    ------
+    SpecError
+        ``FILE: cannot write: <why>`` (e.g. a full disk, no permission, or a
+        parent that is a file), with the file's name.
+    """
+    path = Path(path)
+    payload = data.encode() if isinstance(data, str) else data
+    tmp = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
         with os.fdopen(fd, "wb") as handle:
             handle.write(payload)
             handle.flush()
@@ -39,9 +86,17 @@ def write_atomic(path: Path, data: bytes | str) -> None:
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file the usual mode
         os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+    except BaseException as error:
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
+        if isinstance(error, OSError):
+            raise write_error(path, error) from None
         raise
+
+
+def write_error(path: Path, error: OSError) -> SpecError:
+    """``FILE: cannot write: <why>`` for an OSError met while writing ``path`` (which the error may not name)."""
+    return SpecError(f"cannot write: {error.strerror or error}", source=str(path))
 
 
 def write_json(path: Path, data: Mapping[str, Any]) -> None:
@@ -66,6 +121,10 @@ def write_npz(path: Path, **arrays: np.ndarray) -> None:
     write_atomic(path, buffer.getvalue())
 
 
+#: A line that looks like a CSV header: comma-separated names (only such a header is quoted in a message).
+_CSV_HEADER = re.compile(r"\s*[A-Za-z_][A-Za-z0-9_]*\s*(,\s*[A-Za-z_][A-Za-z0-9_]*\s*)*")
+
+
 def write_controls_csv(path: Path, names: tuple[str, ...], horizon: float, controls: np.ndarray) -> None:
     """Write ``t_start,t_end,<names>``, one row per control interval."""
     intervals = controls.shape[0]
@@ -80,9 +139,12 @@ def read_controls_csv(path: Path, names: tuple[str, ...], horizon: float, interv
                       bounds: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Read a controls CSV written by :func:`write_controls_csv` (or by hand).
 
-    The header must be ``t_start,t_end`` followed by the spec's control names
-    (any order). Rows must tile ``[0, horizon]`` into the spec's intervals.
-    With ``bounds = (lower, upper)`` every value must lie inside them.
+    The file must be a regular UTF-8 file (a byte-order mark is allowed) of at
+    most :data:`~popocp.spec.limits.MAX_CSV_BYTES` bytes. The header must be
+    ``t_start,t_end`` followed by the spec's control names (any order). Rows
+    must tile ``[0, horizon]`` into the spec's intervals. With ``bounds =
+    (lower, upper)`` every value must lie inside them. Messages never quote the
+    file beyond a short header line.
 
     Raises
     ------
@@ -90,15 +152,15 @@ def read_controls_csv(path: Path, names: tuple[str, ...], horizon: float, interv
         Naming the file and line for any mismatch.
     """
     source = str(path)
-    try:
-        lines = [line for line in Path(path).read_text().splitlines() if line.strip()]
-    except (OSError, ValueError) as error:  # ValueError: not UTF-8, or a NUL in the path
-        raise SpecError(f"cannot read controls file: {read_error(error)}", source=source) from None
+    lines = [line for line in read_text(path, MAX_CSV_BYTES, "controls file").splitlines() if line.strip()]
     if not lines:
         raise SpecError("controls file is empty", source=source)
     header = [h.strip() for h in lines[0].split(",")]
     if header[:2] != ["t_start", "t_end"] or sorted(header[2:]) != sorted(names):
-        raise SpecError(f"header must be t_start,t_end,{','.join(names)} (got {','.join(header)})", source=source, line=1)
+        wanted = shorten(f"t_start,t_end,{','.join(names)}")
+        if _CSV_HEADER.fullmatch(lines[0]) and len(lines[0]) <= QUOTE_LENGTH:
+            raise SpecError(f"header must be {wanted} (got {','.join(header)})", source=source, line=1)
+        raise SpecError(f"the first line is not a controls header (it must be {wanted})", source=source, line=1)
     columns = [header.index(name) for name in names]
     if len(lines) - 1 != intervals:
         raise SpecError(f"has {len(lines) - 1} rows, the problem has {intervals} intervals", source=source)

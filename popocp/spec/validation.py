@@ -16,21 +16,26 @@ from typing import Any
 
 import jsonschema
 
-from popocp.errors import SpecError
-from popocp.io import read_error
+from popocp.errors import QUOTE_LENGTH, SpecError, quote, shorten
+from popocp.io import read_text
+from popocp.spec.limits import MAX_INPUT_BYTES, MAX_NESTING
 from popocp.spec.loading import apply_overrides, format_path, read_yaml
 
 Fail = Callable[[Iterable[str | int], str], SpecError]
 
 
 def read_input(path: str | Path, settings: Mapping[str, Any] | Iterable[str], what: str) -> tuple[Any, dict, str]:
-    """``(data, lines, source)`` of a YAML file with ``key.path=value`` settings applied; unreadable → SpecError."""
+    """``(data, lines, source)`` of a YAML file with ``key.path=value`` settings applied.
+
+    The file must be a regular UTF-8 file of at most :data:`~popocp.spec.limits.MAX_INPUT_BYTES` bytes.
+
+    Raises
+    ------
+    SpecError
+        If the file cannot be read, is too large, is not valid YAML, or a setting cannot be applied.
+    """
     source = str(path)
-    try:
-        text = Path(path).read_text()
-    except (OSError, ValueError) as error:  # ValueError: not UTF-8, or a NUL in the path
-        raise SpecError(f"cannot read {what}: {read_error(error)}", source=source) from None
-    data, lines = read_yaml(text, source)
+    data, lines = read_yaml(read_text(path, MAX_INPUT_BYTES, what), source)
     if settings and isinstance(data, dict):
         data = apply_overrides(data, settings)
     return data, lines, source
@@ -68,15 +73,21 @@ def validate(data: Any, schema: dict, fail: Fail, what: str = "a spec") -> None:
         raise fail(path, schema_message(error))
 
 
-def check_plain(data: dict, fail) -> None:
-    """Reject what YAML allows but a spec never means: non-string keys, numbers that are not finite floats."""
+def check_plain(data: dict, fail: Fail) -> None:
+    """Reject what YAML allows but a spec never means.
+
+    Non-string keys, numbers that are not finite floats, and nesting deeper than
+    :data:`~popocp.spec.limits.MAX_NESTING` (possible through ``--set`` or data built in Python).
+    """
     stack: list[tuple[tuple, Any]] = [((), data)]
     while stack:
         path, value = stack.pop()
+        if isinstance(value, (dict, list)) and len(path) >= MAX_NESTING:
+            raise fail(path[:MAX_NESTING], f"nested too deeply (at most {MAX_NESTING} levels)")
         if isinstance(value, dict):
             for key in value:
                 if not isinstance(key, str):
-                    raise fail((*path, str(key)), f"key {key!r} must be a string (quote it)")
+                    raise fail((*path, str(key)), f"key {quote(key)} must be a string (quote it)")
             stack.extend(((*path, k), v) for k, v in reversed(value.items()))
         elif isinstance(value, list):
             stack.extend(((*path, i), v) for i, v in reversed(list(enumerate(value))))
@@ -87,6 +98,7 @@ def check_plain(data: dict, fail) -> None:
 
 
 def schema_message(error: jsonschema.ValidationError) -> str:
+    """One line in words for a schema error (user values quoted and cut)."""
     if error.validator == "oneOf" and error.context:  # say what is wrong in the branch of the right type
         specific = [e for e in error.context if not (e.validator == "type" and not e.relative_path)]
         if specific:
@@ -94,15 +106,17 @@ def schema_message(error: jsonschema.ValidationError) -> str:
         wanted = []
         for e in error.context:
             wanted += e.validator_value if isinstance(e.validator_value, list) else [e.validator_value]
-        return f"must be {' or '.join(dict.fromkeys(wanted))}, got {type(error.instance).__name__} {error.instance!r}"
+        return f"must be {' or '.join(dict.fromkeys(wanted))}, got {type(error.instance).__name__} {quote(error.instance)}"
     if error.validator == "additionalProperties":
         allowed = sorted(error.schema.get("properties", {}))
         extra = sorted(set(error.instance) - set(allowed))
-        return f"unknown key {', '.join(map(repr, extra))} (allowed: {', '.join(allowed)})"
+        return f"unknown key {shorten(', '.join(map(repr, extra)))} (allowed: {', '.join(allowed)})"
     if error.validator == "required":
         return error.message.replace("is a required property", "is missing (a required key)")
     if error.validator == "type":
         wanted = error.validator_value
         wanted = " or ".join(wanted) if isinstance(wanted, list) else wanted
-        return f"must be {wanted}, got {type(error.instance).__name__} {error.instance!r}"
-    return error.message
+        return f"must be {wanted}, got {type(error.instance).__name__} {quote(error.instance)}"
+    if len(error.message) <= 2 * QUOTE_LENGTH:
+        return error.message
+    return f"{quote(error.instance)} fails {error.validator} {shorten(str(error.validator_value))}"
