@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 import popocp
 from popocp import Problem, SpecError, SpecWarning, build_problem
 from popocp.io import read_controls_csv, write_controls_csv
+from popocp.spec import limits
 from popocp.spec.loading import read_yaml
 
 from .conftest import DENSITY_SPECS
@@ -664,7 +665,6 @@ def test_controls_csv_missing_empty_and_binary(tmp_path):
 def test_spec_guess_csv_relative_to_the_spec(tmp_path, monkeypatch):
     (tmp_path / "specs" / "guesses").mkdir(parents=True)
     values = np.tile([0.25, 1.0, 1.75], (100, 1))
-    values[10, 0] = 5.0  # above the bound: clipped to 2
     write_controls_csv(tmp_path / "specs" / "guesses" / "g.csv", NAMES, 3.0, values)
     data = paper()
     data["initial_guess"] = {"controls_csv": "guesses/g.csv"}
@@ -673,12 +673,69 @@ def test_spec_guess_csv_relative_to_the_spec(tmp_path, monkeypatch):
     elsewhere.mkdir()
     monkeypatch.chdir(elsewhere)
     problem = popocp.load(spec)
-    expected = values.copy()
-    expected[10, 0] = 2.0
-    np.testing.assert_array_equal(problem.default_guess(), expected)
+    np.testing.assert_array_equal(problem.default_guess(), values)
     guess = problem.default_guess()
     guess[:] = 0
-    np.testing.assert_array_equal(problem.default_guess(), expected)  # a copy each time
+    np.testing.assert_array_equal(problem.default_guess(), values)  # a copy each time
+
+
+def test_spec_guess_csv_outside_the_bounds_is_refused_like_guess(tmp_path):
+    """The spec's CSV used to be clipped silently, while --guess refused the same values."""
+    values = np.full((100, 3), 0.5)
+    values[10, 0] = 5.0
+    write_controls_csv(tmp_path / "g.csv", NAMES, 3.0, values)
+    data = paper()
+    data["initial_guess"] = {"controls_csv": "g.csv"}
+    error = load_error_for_csv(write_spec(tmp_path, data), tmp_path / "g.csv")
+    assert error.line == 12 and "u1 = 5 is outside its bounds [0, 2]" in error.reason
+
+
+@pytest.mark.parametrize("where", ["/dev/zero", "../g.csv", "sub/../../g.csv", ""])
+def test_spec_guess_csv_must_stay_in_the_specs_directory(tmp_path, where):
+    data = paper()
+    data["initial_guess"] = {"controls_csv": where}
+    spec = write_spec(tmp_path, data)
+    error = load_error(spec)
+    assert error.path == "initial_guess.controls_csv"
+    assert "relative path inside the spec's directory" in error.reason
+
+
+def test_spec_guess_csv_through_a_link_out_of_the_directory(tmp_path):
+    (tmp_path / "spec").mkdir()
+    write_controls_csv(tmp_path / "g.csv", NAMES, 3.0, np.full((100, 3), 0.5))
+    (tmp_path / "spec" / "g.csv").symlink_to(tmp_path / "g.csv")
+    data = paper()
+    data["initial_guess"] = {"controls_csv": "g.csv"}
+    error = load_error(write_spec(tmp_path / "spec", data))
+    assert "leads out of the spec's directory" in error.reason
+
+
+@pytest.mark.parametrize("device", ["/dev/zero", "/dev/urandom"])
+def test_controls_csv_that_is_a_device_is_not_read(device):
+    error = csv_error(Path(device))
+    assert "not a regular file" in error.reason
+
+
+def test_controls_csv_larger_than_the_limit(tmp_path):
+    path = tmp_path / "big.csv"
+    path.write_text("t_start,t_end,u1,u2,u3\n" + "0,1,1,1,1\n" * (limits.MAX_CSV_BYTES // 10 + 1))
+    assert "larger than" in csv_error(path).reason
+
+
+def test_controls_csv_content_is_not_echoed(tmp_path):
+    """The first line of /etc/passwd used to be printed in the header message."""
+    path = tmp_path / "passwd"
+    path.write_text("root:x:0:0:root:/root:/bin/bash\n")
+    error = csv_error(path)
+    assert error.line == 1 and "/bin/bash" not in str(error) and "not a controls header" in error.reason
+    path.write_text("t_start,t_end," + ",".join(f"secret{i}" for i in range(40)) + "\n")
+    assert "secret" not in str(csv_error(path))  # a header too long to quote
+
+
+def test_controls_csv_with_a_byte_order_mark(tmp_path):
+    path = tmp_path / "bom.csv"
+    path.write_bytes(b"\xef\xbb\xbft_start,t_end,u1,u2,u3\n0,1.5,1,2,3\n1.5,3,4,5,6\n")
+    np.testing.assert_array_equal(read_controls_csv(path, NAMES, 3.0, 2), [[1, 2, 3], [4, 5, 6]])
 
 
 def test_spec_guess_csv_errors_name_the_csv(tmp_path):
@@ -787,3 +844,133 @@ def test_read_yaml_maps_key_paths_to_lines():
     assert text[lines[("horizon",)] - 1].startswith("horizon:")
     assert "weight:" in text[lines[("states", 2, "weight")] - 1]
     assert "name: u2" in text[lines[("controls", 1, "max")] - 1]
+
+
+# --------------------------------------------------------------------------- adversarial inputs: YAML
+
+
+BILLION_LAUGHS = "a: &a [lol, lol, lol, lol, lol, lol, lol, lol, lol]\n" + "".join(
+    f"{b}: &{b} [{', '.join([f'*{a}'] * 9)}]\n" for a, b in zip("abcdefgh", "bcdefghi"))
+
+
+def test_yaml_aliases_are_refused_before_they_expand(tmp_path):
+    path = tmp_path / "lol.yaml"
+    path.write_text(BILLION_LAUGHS)
+    error = load_error(path)
+    assert error.line == 1 and "anchors and aliases" in error.reason
+
+
+@pytest.mark.parametrize("value", ["&a [*a]", "&a 1", "*b"])
+def test_yaml_aliases_are_refused_in_settings(value):
+    with pytest.raises(SpecError) as info:
+        popocp.load(PAPER, [f"parameters.k1={value}"])
+    assert str(info.value).startswith("--set: ") and "anchors and aliases" in str(info.value)
+
+
+def test_settings_nested_too_deeply():
+    with pytest.raises(SpecError) as info:
+        popocp.load(PAPER, ["solver.ipopt.x=" + "[" * 20000 + "]" * 20000])
+    assert "nested too deeply" in str(info.value)
+    with pytest.raises(SpecError) as info:
+        popocp.load(PAPER, [".".join(["a"] * 20000) + "=1"])
+    assert "nested too deeply" in str(info.value) and len(str(info.value)) < 300
+    error = load_error(PAPER, ["parameters.k1=" + "[" * 15 + "]" * 15])  # each part fine, together too deep
+    assert "nested too deeply" in error.reason and error.path.startswith("parameters.k1[0]")
+
+
+def test_numbers_without_a_dot_are_floats(tmp_path):
+    """YAML 1.1 reads 1e-6 as a string; --set solver.ncg.gtol=1e-6 used to fail."""
+    problem = popocp.load(PAPER, ["solver.ncg.gtol=1e-6", "epsilon=2E-7", "horizon=3e0"])
+    assert problem.solver.ncg == {"gtol": 1e-6} and problem.objective.epsilon == 2e-7 and problem.horizon == 3.0
+    path = tmp_path / "exp.yaml"
+    path.write_text(PAPER_TEXT.replace("epsilon: 1.0e-7", "epsilon: 1e-9").replace("horizon: 3.0", "horizon: 3e+0"))
+    assert popocp.load(path).objective.epsilon == 1e-9
+    assert read_yaml("a: e5\nb: 1e\nc: 1_000\n", "s.yaml")[0] == {"a": "e5", "b": "1e", "c": 1000}
+
+
+def test_spec_file_larger_than_the_limit(tmp_path):
+    path = tmp_path / "big.yaml"
+    path.write_text(PAPER_TEXT + "#" * limits.MAX_INPUT_BYTES)
+    assert "larger than" in load_error(path).reason
+
+
+def test_a_spec_that_is_a_device_is_not_read():
+    error = load_error(Path("/dev/zero"))
+    assert "not a regular file" in error.reason
+
+
+def test_quoted_user_text_is_cut():
+    """A 1 MB expression used to give a 1 MB error line."""
+    huge = "x+" * 500_000 + "1"
+    for setting in (f"states[2].initial={huge}", f"transitions[0].rate=u{'9' * 10**6}",
+                    f"discretization.scheme={huge}", f"solver.ipopt.{'a' * 10**6}_lib=1"):
+        with pytest.raises(SpecError) as info:
+            popocp.load(PAPER, [setting])
+        assert len(str(info.value)) < 400 and "…" in str(info.value)
+
+
+# --------------------------------------------------------------------------- adversarial inputs: limits
+
+
+@pytest.mark.parametrize(
+    ("setting", "where", "wanted"),
+    [("intervals=1e9", "intervals", "above 10,000 (the limit)"),
+     ("intervals=5000", "intervals", "intervals × controls = 15,000 unknowns"),
+     ("discretization.cells=1e8", "discretization.cells", "100,000,000 cells, above 1,000,000"),
+     ("discretization.cells=900000", "discretization.cells", "numbers per trajectory"),
+     ("discretization.fine_factor=1000000", "discretization.fine_factor", "the fine grid"),
+     ("transcription.steps_per_interval=1e9", "transcription.steps_per_interval", "RK4 steps per sweep"),
+     ("multistart.random=1e6", "multistart.random", "1,000,003 starts, above 100"),
+     ("multistart.shifts=[" + ",".join(["1"] * 200) + "]", "multistart.shifts", "starts, above 100"),
+     ("multistart.seed=-1", "multistart.seed", "minimum of 0"),
+     ("domain.x=[-1e308, 1e308]", "domain.x", "within ±1e+09"),
+     ("domain.x=[1e8, 100000000.01]", "domain.x", "cannot be told apart"),
+     ("states[2].initial=1e308", "states[2].initial", "above 1e+100 (the limit)"),
+     ("states[2].weight=sqrt(-1) if 1.25 < x < 1.2501 else 0", "states[2].weight", "not finite"),
+     ("states[2].initial=sqrt(-1) if 2.5 < x < 2.501 else 0", "states[2].initial", "not finite"),
+     ("name=../../x", "name", "does not match"),
+     ("name=/tmp/x", "name", "does not match"),
+     ("name=" + "a" * 65, "name", "does not match")],
+)
+def test_sizes_and_values_beyond_their_limits(setting, where, wanted):
+    error = load_error(PAPER, [setting])
+    assert error.path == where
+    assert wanted in error.reason
+
+
+def test_too_many_states_in_the_plane_and_per_axis():
+    plane = ROOT / "problems" / "plane_gather.yaml"
+    error = load_error(plane, ["discretization.cells=[100000000, 1]"])
+    assert error.path == "discretization.cells" and "100000000×1" in error.reason
+    data = paper()
+    data["states"] = [{"name": f"s{i}", "velocity": 0} for i in range(1000)]
+    with pytest.raises(SpecError) as info:
+        build_problem(data, "many.yaml")
+    assert info.value.path == "states" and "1,000 states, above 100" in info.value.reason
+
+
+@pytest.mark.parametrize("option", ["output_file", "option_file_name", "file_print_level", "hsllib", "pardisolib"])
+@pytest.mark.parametrize("section", ["ipopt", "options"])
+def test_ipopt_options_that_name_files_are_refused(tmp_path, option, section):
+    target = tmp_path / "victim"
+    target.write_text("keep me")
+    error = load_error(PAPER, [f"solver.{section}.{option}={target}"])
+    assert error.path == f"solver.{section}.{option}" and "files or libraries are refused" in error.reason
+    assert target.read_text() == "keep me"
+
+
+def test_harmless_ipopt_options_pass():
+    problem = popocp.load(PAPER, ["solver.ipopt.print_level=3", "solver.ipopt.linear_solver=mumps"])
+    assert problem.solver.options == {"print_level": 3, "linear_solver": "mumps"}
+
+
+def test_a_density_that_is_nan_between_the_samples_fails_when_discretised():
+    """The expression check samples 257 points and the mass grid 4096 cells; a grid can still meet a NaN."""
+    problem = popocp.load(PAPER, ["discretization.cells=100000", "discretization.fine_factor=2",
+                                  "states[1].initial=sqrt(-1) if 3.00001 < x < 3.00002 else 0"])
+    with pytest.raises(SpecError) as info:
+        problem.discretize()
+    assert_one_line(info.value, PAPER)
+    assert info.value.path == "states[1].initial" and "cell averages are not finite on the 100000-cell grid" in str(
+        info.value)
+    assert info.value.line == line_of(PAPER, "name: right")

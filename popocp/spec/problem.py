@@ -13,8 +13,10 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
+import re
 import warnings
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -24,13 +26,15 @@ import numpy as np
 
 from popocp.discretize.grid import Grid, PlaneGrid
 from popocp.discretize.schemes import SCHEMES
+from popocp.errors import SpecError, quote
 from popocp.io import read_controls_csv
 from popocp.model import Field, PopulationModel, Transition
 from popocp.optimize.objective import ControlCostL2, Objective, TerminalWeight
 from popocp.optimize.registry import NLP_SOLVERS, TRANSCRIPTIONS
 from popocp.spec.expressions import Expression, ExpressionError, parse_expression
 from popocp.spec.loading import apply_overrides
-from popocp.spec.validation import failure, package_schema, read_input, validate
+from popocp.spec import limits
+from popocp.spec.validation import Fail, failure, package_schema, read_input, validate
 
 if TYPE_CHECKING:
     from popocp.discretize.mol import Discretization
@@ -50,6 +54,15 @@ FINE_FACTOR = {1: 16, 2: 4}
 
 #: Names of the coordinates, by axis.
 AXES = ("x", "y")
+
+FILE_OPTIONS = re.compile(r"file|lib$")
+"""``solver.ipopt`` and ``solver.options`` names refused: every name that contains ``file`` or ends in ``lib``.
+
+These are the Ipopt options that name or control files (``output_file``,
+``option_file_name``, ``file_print_level``, ``file_append``,
+``ma77_file_size``) or libraries loaded at run time (``hsllib``,
+``pardisolib``): through them a spec could write, read or load any file.
+"""
 
 
 class SpecWarning(UserWarning):
@@ -190,6 +203,7 @@ class Problem:
     initial_guess: np.ndarray | None = field(compare=False)
     source: str = "<spec>"
     data: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
+    lines: Mapping[tuple, int] = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def dimension(self) -> int:
@@ -250,10 +264,29 @@ class Problem:
         return axes[0] if self.dimension == 1 else PlaneGrid(*axes)
 
     def discretize(self, cells: int | tuple[int, ...] | None = None, scheme: str | None = None) -> Discretization:
-        """The model on a grid (the spec's, unless ``cells``/``scheme`` are given)."""
+        """The model on a grid (the spec's, unless ``cells``/``scheme`` are given).
+
+        Raises
+        ------
+        SpecError
+            If a cell average of an initial density, a functional weight or a
+            face velocity is not finite or exceeds :data:`~popocp.spec.limits.MAX_MAGNITUDE`
+            (the expressions are checked on samples only; a grid can meet what
+            the samples missed), naming the state's key.
+        """
         from popocp.discretize.mol import Discretization
 
-        return Discretization(self.model, self.grid(cells), self.discretization.scheme if scheme is None else scheme)
+        disc = Discretization(self.model, self.grid(cells), self.discretization.scheme if scheme is None else scheme)
+        size = disc.grid.size
+        label = f"{grid_label(disc.grid.shape)}-cell grid"
+        for i, state in enumerate(self.states):
+            faces = [side.ravel() for pair in disc.face_velocities(self.model.velocities[i]) for side in pair]
+            for key, values, what in (("initial", disc.initial_state[i * size:(i + 1) * size], "cell averages"),
+                                      ("weight", disc.grid.functional_weights(self.field(state.weight)),
+                                       "functional weights"),
+                                      ("velocity", np.concatenate(faces), "face velocities")):
+                _check_magnitude(values, lambda message: self.error(("states", i, key), f"{what} {message} on the {label}"))
+        return disc
 
     def default_guess(self) -> np.ndarray:
         """``(K, C)`` initial guess: the controls CSV if given, else each control's ``guess``."""
@@ -263,7 +296,21 @@ class Problem:
 
     def with_settings(self, settings: Mapping[str, Any] | Iterable[str]) -> Problem:
         """A copy with ``key.path`` settings applied and validated, e.g. ``{"discretization.cells": 200}``."""
-        return build_problem(apply_overrides(dict(self.data), settings), self.source)
+        return build_problem(apply_overrides(dict(self.data), settings), self.source, self.lines)
+
+    def error(self, path: Iterable[str | int], message: str) -> SpecError:
+        """A :class:`SpecError` about the spec key ``path``, at its line in the spec file (if known)."""
+        return failure(self.source, self.lines)(path, message)
+
+
+def _check_magnitude(values: np.ndarray, error: Callable[[str], SpecError]) -> None:
+    """Raise ``error(message)`` unless every value is finite and at most MAX_MAGNITUDE in size."""
+    values = np.asarray(values)
+    if not np.all(np.isfinite(values)):
+        raise error("are not finite")
+    largest = float(np.max(np.abs(values), initial=0.0))
+    if largest > limits.MAX_MAGNITUDE:
+        raise error(f"reach {largest:.3g}, above {limits.MAX_MAGNITUDE:g} (the limit)")
 
 
 def _field(expression: Expression, dimension: int) -> Field:
@@ -327,6 +374,7 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[tuple, int] 
     fail = failure(source, lines)
     validate(data, package_schema("popocp.spec"), fail, "a spec")
     merged = _with_defaults(data)
+    _check_counts(merged, fail)
 
     parameters = merged.get("parameters", {})
     domain = []
@@ -336,6 +384,12 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[tuple, int] 
         lower, upper = (float(v) for v in merged["domain"][axis])
         if not upper > lower:
             raise fail(("domain", axis), f"upper end {upper} must exceed lower end {lower}")
+        if max(abs(lower), abs(upper)) > limits.MAX_COORDINATE:
+            raise fail(("domain", axis), f"ends must lie within ±{limits.MAX_COORDINATE:g} (the limit), "
+                                         f"got [{lower:g}, {upper:g}]")
+        if upper - lower < limits.MIN_RELATIVE_LENGTH * max(abs(lower), abs(upper)):
+            raise fail(("domain", axis), f"length {upper - lower:g} is below {limits.MIN_RELATIVE_LENGTH:g} of its ends "
+                                         f"(the limit: cells this small cannot be told apart)")
         domain.append((lower, upper))
     dimension = len(domain)
     variables = AXES[:dimension]
@@ -347,9 +401,9 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[tuple, int] 
             parsed = parse_expression(text, variables=variables, parameters=parameters)
             values = parsed(**dict(zip(variables, samples)))
         except ExpressionError as error:
-            raise fail(path, f"bad expression {text!r}: {error}") from None
-        if not np.all(np.isfinite(values)):
-            raise fail(path, f"expression {text!r} is not finite on the domain")
+            raise fail(path, f"bad expression {quote(text)}: {error}") from None
+        _check_magnitude(values, lambda message: fail(path, f"expression {quote(text)}: its values {message} "
+                                                            f"on the domain"))
         return parsed
 
     def velocity(path: tuple, value: Any) -> tuple[Expression, ...]:
@@ -389,13 +443,14 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[tuple, int] 
     for i, item in enumerate(merged["transitions"]):
         for key in ("from", "to"):
             if item[key] not in state_index:
-                raise fail(("transitions", i, key), f"unknown state {item[key]!r} (states: {', '.join(state_index)})")
+                raise fail(("transitions", i, key), f"unknown state {quote(item[key])} (states: {', '.join(state_index)})")
         if item["from"] == item["to"]:
             raise fail(("transitions", i, "to"), "a transition must change the state")
         rate = item["rate"]
         if isinstance(rate, str):
             if rate not in control_index:
-                raise fail(("transitions", i, "rate"), f"unknown control {rate!r} (controls: {', '.join(control_index)})")
+                raise fail(("transitions", i, "rate"),
+                           f"unknown control {quote(rate)} (controls: {', '.join(control_index)})")
             transitions.append(Transition(state_index[item["from"]], state_index[item["to"]], control_index[rate]))
         else:
             if rate < 0:
@@ -404,19 +459,39 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[tuple, int] 
 
     disc = merged["discretization"]
     if disc["scheme"] not in SCHEMES:
-        raise fail(("discretization", "scheme"), f"unknown scheme {disc['scheme']!r} (allowed: {', '.join(SCHEMES)})")
+        raise fail(("discretization", "scheme"),
+                   f"unknown scheme {quote(disc['scheme'])} (allowed: {', '.join(SCHEMES)})")
     transcription = merged["transcription"]
     if transcription["method"] not in TRANSCRIPTIONS:
         raise fail(("transcription", "method"),
-                   f"unknown transcription {transcription['method']!r} (allowed: {', '.join(TRANSCRIPTIONS)})")
+                   f"unknown transcription {quote(transcription['method'])} (allowed: {', '.join(TRANSCRIPTIONS)})")
     steps = transcription["steps_per_interval"]
+    steps = steps if steps == "auto" else int(steps)
 
-    cells = disc["cells"]
+    cells = [int(n) for n in disc["cells"]] if isinstance(disc["cells"], list) else int(disc["cells"])
     if isinstance(cells, list) and len(cells) != dimension:
         raise fail(("discretization", "cells"), f"give one cell count per axis ({dimension}), or a single integer")
     fine_factor = int(disc.get("fine_factor", FINE_FACTOR[dimension]))
-
     horizon, intervals = float(merged["horizon"]), int(merged["intervals"])
+    shape = _shape(cells, dimension)
+    _check_grid(shape, len(states), intervals, ("discretization", "cells"), "", fail)
+    _check_grid(tuple(n * fine_factor for n in shape), len(states), intervals, ("discretization", "fine_factor"),
+                "the fine grid (cells × fine_factor per axis): ", fail)
+    if steps != "auto" and intervals * steps > limits.MAX_RK4_STEPS:
+        raise fail(("transcription", "steps_per_interval"),
+                   f"intervals × steps_per_interval = {intervals * steps:,} RK4 steps per sweep, "
+                   f"above {limits.MAX_RK4_STEPS:,} (the limit)")
+    random_starts, shifts = int(merged["multistart"]["random"]), merged["multistart"]["shifts"]
+    if 1 + random_starts + len(shifts) > limits.MAX_STARTS:
+        raise fail(("multistart", "random" if random_starts > len(shifts) else "shifts"),
+                   f"1 + random + shifts = {1 + random_starts + len(shifts):,} starts, "
+                   f"above {limits.MAX_STARTS} (the limit)")
+    for section in ("ipopt", "options"):
+        for key in merged["solver"].get(section, {}):
+            if FILE_OPTIONS.search(key):
+                raise fail(("solver", section, key), "solver options that name or control files or libraries are "
+                                                     "refused (any name that contains 'file' or ends in 'lib')")
+
     for a, (low, high) in enumerate(domain):
         speed = max(float(np.max(np.abs(s.velocity[a](**dict(zip(variables, samples)))))) for s in states)
         if speed * horizon / intervals >= high - low:
@@ -425,17 +500,14 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[tuple, int] 
 
     guess = None
     if "controls_csv" in merged.get("initial_guess", {}):
-        csv = Path(merged["initial_guess"]["controls_csv"])
-        if not csv.is_absolute() and source != "<spec>":
-            csv = Path(source).parent / csv
-        guess = read_controls_csv(csv, tuple(c.name for c in controls), horizon, intervals)
-        lows, highs = np.array([c.lower for c in controls]), np.array([c.upper for c in controls])
-        guess = np.clip(guess, lows, highs)
+        csv = _guess_path(merged["initial_guess"]["controls_csv"], source, fail)
+        bounds = np.array([c.lower for c in controls]), np.array([c.upper for c in controls])
+        guess = read_controls_csv(csv, tuple(c.name for c in controls), horizon, intervals, bounds)
 
     solver = merged["solver"]
     solver_name = solver.get("name", "ipopt")
     if solver_name not in NLP_SOLVERS:
-        raise fail(("solver", "name"), f"unknown NLP solver {solver_name!r} (allowed: {', '.join(NLP_SOLVERS)})")
+        raise fail(("solver", "name"), f"unknown NLP solver {quote(solver_name)} (allowed: {', '.join(NLP_SOLVERS)})")
     if transcription["presolve"] == "ncg-warm" and solver_name != "ipopt":
         raise fail(("transcription", "presolve"), f"ncg-warm sets Ipopt's warm-start options; solver.name is "
                                                   f"{solver_name!r} (use ncg or none)")
@@ -455,20 +527,59 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[tuple, int] 
             terminal=(TerminalWeight(tuple(_field(s.weight, dimension) for s in states)),),
             control_cost=ControlCostL2(float(merged["epsilon"])),
         ),
-        discretization=DiscretizationSettings(_shape(cells, dimension), disc["scheme"], fine_factor),
-        transcription=TranscriptionSettings(transcription["method"], None if steps == "auto" else int(steps),
+        discretization=DiscretizationSettings(shape, disc["scheme"], fine_factor),
+        transcription=TranscriptionSettings(transcription["method"], None if steps == "auto" else steps,
                                             transcription["presolve"]),
         solver=SolverSettings(solver_name, {**solver.get("ipopt", {}), **solver.get("options", {})},
                               dict(solver["ncg"])),
-        multistart=MultistartSettings(int(merged["multistart"]["random"]),
-                                      tuple(int(s) for s in merged["multistart"]["shifts"]),
-                                      int(merged["multistart"]["seed"])),
+        multistart=MultistartSettings(random_starts, tuple(int(s) for s in shifts), int(merged["multistart"]["seed"])),
         initial_guess=guess,
         source=source,
         data=data,
+        lines=dict(lines or {}),
     )
-    _warn_about_mass(problem)
+    _check_on_a_fine_grid(problem)
     return problem
+
+
+def _check_counts(merged: dict, fail: Fail) -> None:
+    """States, controls, transitions, intervals and K·C within their limits (before anything is evaluated)."""
+    for key, limit in (("states", limits.MAX_STATES), ("controls", limits.MAX_CONTROLS),
+                       ("transitions", limits.MAX_TRANSITIONS)):
+        if len(merged[key]) > limit:
+            raise fail((key,), f"{len(merged[key]):,} {key}, above {limit:,} (the limit)")
+    intervals = int(merged["intervals"])
+    if intervals > limits.MAX_INTERVALS:
+        raise fail(("intervals",), f"{intervals:,} intervals, above {limits.MAX_INTERVALS:,} (the limit)")
+    unknowns = intervals * len(merged["controls"])
+    if unknowns > limits.MAX_CONTROL_VALUES:
+        raise fail(("intervals",), f"intervals × controls = {unknowns:,} unknowns, "
+                                   f"above {limits.MAX_CONTROL_VALUES:,} (the limit)")
+
+
+def _check_grid(shape: tuple[int, ...], states: int, intervals: int, path: tuple, what: str, fail: Fail) -> None:
+    """Cells per axis and in all, and the numbers of one stored trajectory, within their limits."""
+    cells = math.prod(shape)
+    if max(shape) > limits.MAX_CELLS or cells > limits.MAX_CELLS:
+        label = f"{grid_label(shape)} = " if len(shape) > 1 else ""
+        raise fail(path, f"{what}{label}{cells:,} cells, above {limits.MAX_CELLS:,} (the limit)")
+    values = (intervals + 1) * states * cells
+    if values > limits.MAX_STATE_VALUES:
+        raise fail(path, f"{what}(intervals + 1) × states × cells = {values:,} numbers per trajectory, "
+                         f"above {limits.MAX_STATE_VALUES:,} (the limit)")
+
+
+def _guess_path(text: str, source: str, fail: Fail) -> Path:
+    """``initial_guess.controls_csv`` as a path: relative to the spec's directory and inside it."""
+    path = ("initial_guess", "controls_csv")
+    relative = Path(text)
+    if relative.is_absolute() or ".." in relative.parts or not relative.parts:
+        raise fail(path, f"{quote(text)} must be a relative path inside the spec's directory (no '..')")
+    base = Path(source).parent if source != "<spec>" else Path()
+    resolved = os.path.realpath(base / relative)
+    if os.path.commonpath([resolved, os.path.realpath(base)]) != os.path.realpath(base):
+        raise fail(path, f"{quote(text)} leads out of the spec's directory (through a link)")
+    return base / relative
 
 
 def _with_defaults(data: dict) -> dict:
@@ -490,8 +601,24 @@ def _unique_names(items, section: str, fail) -> dict[str, int]:
     return index
 
 
-def _warn_about_mass(problem: Problem) -> None:
+def _check_on_a_fine_grid(problem: Problem) -> None:
+    """Check the expressions' cell averages on a fine grid (finite, not too large), and warn unless the mass is 1.
+
+    The grid (4096 cells, or 64² in the plane) catches much of what the samples of the
+    expression check miss; :meth:`Problem.discretize` checks every grid that is used.
+    """
     grid = problem.grid(4096 if problem.dimension == 1 else 64)  # 64² cells × 8² Gauss points: mass to ~1e-8
-    mass = sum(float(np.sum(grid.cell_averages(f)) * grid.cell_volume) for f in problem.model.initial_densities)
+    label = f"{grid_label(grid.shape)}-cell grid"
+    model = problem.model
+    mass = 0.0
+    for i, state in enumerate(problem.states):
+        for key, functions in (("initial", [model.initial_densities[i]]), ("weight", [problem.field(state.weight)]),
+                               ("velocity", model.velocities[i])):
+            for function in functions:
+                averages = grid.cell_averages(function)
+                _check_magnitude(averages, lambda message: problem.error(("states", i, key),
+                                                                         f"cell averages {message} on the {label}"))
+                if key == "initial":
+                    mass += float(np.sum(averages) * grid.cell_volume)
     if abs(mass - 1.0) > 1e-3:
         warnings.warn(f"{problem.source}: initial densities integrate to {mass:.6g}, not 1", SpecWarning, stacklevel=3)
