@@ -29,15 +29,16 @@ from __future__ import annotations
 import dataclasses
 import itertools
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from popocp.errors import SpecError
 from popocp.optimize.reduced import ReducedProblem
 from popocp.optimize.registry import NLP_SOLVERS
 from popocp.optimize.result import Result, problem_and_controls
 from popocp.optimize.solve import reduced_problem
+from popocp.spec.limits import MAX_RK4_STEPS, MAX_STATE_VALUES
 from popocp.spec.problem import Problem
 from popocp.optimize.switching import switching_times
 
@@ -235,6 +236,13 @@ def check(
     Returns
     -------
     CheckReport
+
+    Raises
+    ------
+    SpecError
+        If the checker's trajectory, which keeps every RK4 step, would exceed
+        :data:`~popocp.spec.limits.MAX_STATE_VALUES` numbers or
+        :data:`~popocp.spec.limits.MAX_RK4_STEPS` steps (``--cells`` or the spec's grid too fine).
     """
     problem, controls = problem_and_controls(source, controls)
     if isinstance(source, Result):
@@ -243,6 +251,14 @@ def check(
     base = reduced_problem(problem, cells=options.cells) if options.cells else coarse
     sampled = dataclasses.replace(base, steps=max(base.steps, options.substeps))
     n = sampled.steps
+    kept = (problem.intervals * n + 1) * sampled.discretization.size
+    if problem.intervals * n > MAX_RK4_STEPS or kept > MAX_STATE_VALUES:
+        message = (f"the check keeps every RK4 step: {problem.intervals} intervals × {n} steps × "
+                   f"{sampled.discretization.size:,} states × cells = {kept:,} numbers, above "
+                   f"{MAX_STATE_VALUES:,} (the limit; at most {MAX_RK4_STEPS:,} steps); check on fewer cells")
+        if options.cells:
+            raise SpecError(message, source="--cells")
+        raise problem.error(("discretization", "cells"), message)
     states = sampled.forward(controls, substeps=True)
     costates = sampled.adjoint(controls, substeps=True)
     t = np.linspace(0.0, problem.horizon, problem.intervals * n + 1)
@@ -354,28 +370,3 @@ def _zero_crossings(samples: np.ndarray, tol: float, dt: float, n: int) -> tuple
             fraction = samples[j] / (samples[j] - samples[j + 1])
             crossings.append(float((j + fraction) * dt))
     return tuple(crossings)
-
-
-def load_result_dir(directory: str | Path) -> tuple[Problem, np.ndarray, np.ndarray | None, str]:
-    """``(problem, controls, multipliers, multipliers_source)`` from a directory written by ``Result.save``."""
-    import json
-
-    from popocp.errors import SpecError
-    from popocp.io import read_controls_csv
-    from popocp.spec.problem import load
-
-    directory = Path(directory)
-    for name in ("spec.yaml", "controls.csv", "summary.json"):
-        if not (directory / name).exists():
-            raise SpecError(f"not a result directory (no {name})", source=str(directory))
-    problem = load(directory / "spec.yaml")
-    controls = read_controls_csv(directory / "controls.csv", problem.control_names, problem.horizon, problem.intervals)
-    try:
-        summary = json.loads((directory / "summary.json").read_text())
-        multipliers = None
-        if (directory / "density.npz").exists():
-            with np.load(directory / "density.npz") as data:
-                multipliers = data.get("multipliers")
-    except (ValueError, OSError) as error:  # corrupt JSON or npz
-        raise SpecError(f"unreadable result file: {str(error).splitlines()[0]}", source=str(directory)) from None
-    return problem, controls, multipliers, summary.get("multipliers_source", "")

@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -10,8 +16,12 @@ import numpy as np
 import yaml
 
 from popocp._version import __version__
-from popocp.io import write_atomic, write_controls_csv, write_json, write_npz
-from popocp.spec.problem import Problem
+from popocp.errors import SpecError, quote
+from popocp.io import (read_bounded, read_controls_csv, write_atomic, write_controls_csv, write_error, write_json,
+                       write_npz)
+from popocp.spec.limits import MAX_RESULT_FILE_BYTES
+from popocp.spec.problem import Problem, load
+from popocp.spec.validation import failure, validate
 from popocp.optimize.solution import Solution
 from popocp.optimize.switching import schedule_switching_times
 
@@ -177,9 +187,55 @@ class Result:
         }
 
     def save(self, directory: str | Path, figures: bool = True) -> Path:
-        """Write ``summary.json``, ``controls.csv``, ``density.npz``, ``spec.yaml`` (and PNG figures) atomically."""
+        """Write the result directory: all of its files appear at once, or none.
+
+        The files (``summary.json``, ``controls.csv``, ``density.npz``,
+        ``spec.yaml``, ``cost_history.csv`` for the indirect method, and the
+        PNG figures) are written into a temporary sibling directory, which is
+        then renamed to ``directory``. An existing result directory there is
+        replaced (with everything in it); any other non-empty directory is
+        left alone. ``summary.json`` records the SHA-256 of every other file
+        under ``files``, which :meth:`load` checks.
+
+        Returns
+        -------
+        pathlib.Path
+            ``directory``.
+
+        Raises
+        ------
+        SpecError
+            If ``directory`` is a file or a directory that is not a result, or cannot be written.
+        """
         directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
+        replace = _replaceable(directory)
+        try:
+            directory.parent.mkdir(parents=True, exist_ok=True)
+            staging = Path(tempfile.mkdtemp(dir=directory.parent, prefix=f".{directory.name}.", suffix=".tmp"))
+        except OSError as error:
+            raise write_error(directory, error) from None
+        try:
+            self._write_files(staging, figures)
+            write_json(staging / "summary.json", {**self.summary(), "files": _hashes(staging)})
+            umask = os.umask(0)
+            os.umask(umask)
+            try:
+                os.chmod(staging, 0o777 & ~umask)  # mkdtemp creates 0700; give the directory the usual mode
+                if replace:
+                    old = Path(tempfile.mkdtemp(dir=directory.parent, prefix=f".{directory.name}.", suffix=".old"))
+                    os.replace(directory, old)
+                    os.replace(staging, directory)
+                    shutil.rmtree(old)
+                else:
+                    os.replace(staging, directory)  # replaces an empty directory
+            except OSError as error:
+                raise write_error(directory, error) from None
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+        return directory
+
+    def _write_files(self, directory: Path, figures: bool) -> None:
+        """Every file of the result directory but ``summary.json``."""
         spec = {k: v for k, v in self.problem.data.items() if k != "initial_guess"}
         write_atomic(directory / "spec.yaml", f"# effective spec of this result (from {Path(self.problem.source).name})\n"
                      + yaml.safe_dump(spec, sort_keys=False, allow_unicode=True))
@@ -197,8 +253,67 @@ class Result:
             from popocp.plotting import figures as plots
 
             plots.save_figures(self, directory)
-        write_json(directory / "summary.json", self.summary())
-        return directory
+
+    @classmethod
+    def load(cls, directory: str | Path) -> Result:
+        """Read a result directory written by :meth:`save`, checking that it is complete and of one run.
+
+        Every file listed in ``summary.json`` must be there with its recorded
+        SHA-256; ``density.npz`` must hold the arrays of the problem in
+        ``spec.yaml``, each checked by its header (shape, type, at most
+        :data:`~popocp.spec.limits.MAX_RESULT_FILE_BYTES` bytes) before it is read.
+
+        Returns
+        -------
+        Result
+            With the problem of ``spec.yaml`` (without its initial guess).
+            ``starts`` holds the winning start only, with what the files keep
+            of its :class:`~popocp.Solution` (controls, multipliers, cost
+            history, status and iterations; not its presolve run or solver
+            statistics): the other starts' solutions are not saved, and
+            ``summary.json`` lists them all.
+
+        Raises
+        ------
+        SpecError
+            For a directory that is not a result, or is incomplete, mixed (a
+            file of another run) or corrupt, naming the file.
+        """
+        directory = Path(directory)
+        summary_path = directory / "summary.json"
+        if not summary_path.is_file():
+            raise SpecError("not a result directory (no summary.json)", source=str(directory))
+        summary = _read_summary(summary_path)
+        for name, digest in summary["files"].items():
+            if Path(name).name != name:
+                raise SpecError(f"files: {name!r} is not a file name", source=str(summary_path))
+            if not (directory / name).is_file():
+                raise SpecError(f"incomplete result directory: {name} is missing", source=str(directory))
+            data = read_bounded(directory / name, MAX_RESULT_FILE_BYTES, "result file")
+            if hashlib.sha256(data).hexdigest() != digest:
+                raise SpecError("does not match the hash in summary.json (changed, or from another run)",
+                                source=str(directory / name))
+        problem = load(directory / "spec.yaml")
+        controls = read_controls_csv(directory / "controls.csv", problem.control_names, problem.horizon,
+                                     problem.intervals, (problem.model.control_lower, problem.model.control_upper))
+        arrays = _read_arrays(directory / "density.npz", problem)
+        grid = summary["grid"]
+        winner = next((s for s in summary["starts"] if s["label"] == summary["winning_start"]), None)
+        if winner is None:
+            raise SpecError(f"winning_start {quote(summary['winning_start'])} is not one of the starts",
+                            source=str(summary_path))
+        solution = Solution(controls, winner["status"], winner["success"], winner["iterations"], arrays["multipliers"],
+                            summary["multipliers_source"], cost_history=arrays.get("cost_history"))
+        return cls(
+            problem=problem, method=summary["method"], transcription=summary["transcription"],
+            success=summary["success"], status=summary["status"], message=summary["message"], controls=controls,
+            x=arrays["x"], t=arrays["t"], rho=arrays["rho"], J=summary["J"], J_eps=summary["J_eps"],
+            J_fine=summary["J_fine"], fine_cells=grid["fine_cells"], wall_time_s=summary["wall_time_s"],
+            mass_out=summary["mass_out"], min_density=summary["min_density"],
+            steps_per_interval=grid["rk4_steps_per_interval"], multipliers=arrays["multipliers"],
+            multipliers_source=summary["multipliers_source"],
+            starts=(Start(winner["label"], winner["J"], winner["J_eps"], solution),), winner=0, y=arrays.get("y"),
+        )
 
     def plot(self) -> Figure:
         """Controls (like the paper's Fig. 3) and density snapshots (Figs. 4-5); returns the figure."""
@@ -240,3 +355,115 @@ class Result:
     def snapshot_indices(self, fractions: tuple[float, ...] = SNAPSHOT_FRACTIONS) -> list[int]:
         """Indices into ``t`` nearest to the given fractions of T (0.6, 1.2, 1.8, 2.4, 3 h for the paper)."""
         return [int(np.argmin(np.abs(self.t - f * self.problem.horizon))) for f in fractions]
+
+
+#: Files that every result directory has (``summary.json`` lists them with their hashes).
+RESULT_FILES = ("spec.yaml", "controls.csv", "density.npz")
+
+_NUMBER = {"type": "number"}
+_INTEGER = {"type": "integer", "minimum": 0}
+_STRING = {"type": "string"}
+
+#: What :meth:`Result.load` needs of ``summary.json`` (written by :meth:`Result.save`; other keys are not read).
+SUMMARY_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "required": ["method", "transcription", "success", "status", "message", "J", "J_eps", "J_fine",
+                 "wall_time_s", "mass_out", "min_density", "multipliers_source", "starts", "winning_start", "grid",
+                 "files"],
+    "properties": {
+        **{key: _NUMBER for key in ("J", "J_eps", "J_fine", "wall_time_s", "mass_out", "min_density")},
+        **{key: _STRING for key in ("method", "transcription", "status", "message", "multipliers_source",
+                                    "winning_start")},
+        "success": {"type": "boolean"},
+        "grid": {"type": "object", "required": ["fine_cells", "rk4_steps_per_interval"],
+                 "properties": {"fine_cells": _INTEGER, "rk4_steps_per_interval": _INTEGER}},
+        "starts": {"type": "array", "items": {
+            "type": "object", "required": ["label", "J", "J_eps", "status", "success", "iterations"],
+            "properties": {"label": _STRING, "J": _NUMBER, "J_eps": _NUMBER, "status": _STRING,
+                           "success": {"type": "boolean"}, "iterations": _INTEGER}}},
+        "files": {"type": "object", "required": list(RESULT_FILES),
+                  "additionalProperties": {"type": "string", "pattern": "^[0-9a-f]{64}$"}},
+    },
+}
+
+
+def _replaceable(directory: Path) -> bool:
+    """Whether ``directory`` is an existing result directory (to be replaced); refuse anything else but nothing."""
+    if not directory.exists() and not directory.is_symlink():
+        return False
+    if not directory.is_dir():
+        raise SpecError("cannot write: exists and is not a directory", source=str(directory))
+    if not any(directory.iterdir()):
+        return False
+    try:
+        summary = json.loads(read_bounded(directory / "summary.json", MAX_RESULT_FILE_BYTES, "summary"))
+    except (SpecError, ValueError):
+        summary = None
+    if not (isinstance(summary, dict) and "popocp_version" in summary):
+        raise SpecError("cannot write: a directory that is not a popocp result (no summary.json of one) is in the "
+                        "way; choose another -o or remove it", source=str(directory))
+    return True
+
+
+def _hashes(directory: Path) -> dict[str, str]:
+    """SHA-256 of every file in ``directory``, by name."""
+    return {path.name: hashlib.sha256(path.read_bytes()).hexdigest()
+            for path in sorted(directory.iterdir()) if path.is_file()}
+
+
+def _read_summary(path: Path) -> dict[str, Any]:
+    """``summary.json``, checked against :data:`SUMMARY_SCHEMA`."""
+    try:
+        summary = json.loads(read_bounded(path, MAX_RESULT_FILE_BYTES, "summary"))
+    except ValueError as error:
+        if isinstance(error, SpecError):
+            raise
+        raise SpecError(f"not valid JSON: {str(error).splitlines()[0]}", source=str(path)) from None
+    if isinstance(summary, dict) and "popocp_version" in summary and "files" not in summary:
+        raise SpecError("written by a popocp without file hashes; solve again", source=str(path))
+    validate(summary, SUMMARY_SCHEMA, failure(str(path), None), "summary.json")
+    return summary
+
+
+def _read_arrays(path: Path, problem: Problem) -> dict[str, np.ndarray]:
+    """The arrays of ``density.npz``, each header checked against the problem's shapes before it is read."""
+    states, intervals, shape = len(problem.states), problem.intervals, problem.discretization.shape
+    cells = problem.discretization.cells
+    expected: dict[str, tuple[int | None, ...]] = {
+        "x": (shape[0],), "t": (intervals + 1,), "rho": (states, intervals + 1, cells),
+        "states": (states,), "shape": (problem.dimension,), "multipliers": (intervals, states * cells),
+        "cost_history": (None, 2)}
+    if problem.dimension == 2:
+        expected["y"] = (shape[1],)
+    required = {"x", "t", "rho", "states", "shape", "multipliers"} | ({"y"} if problem.dimension == 2 else set())
+    source = str(path)
+    try:
+        with zipfile.ZipFile(path) as archive:
+            members = {name.removesuffix(".npy"): name for name in archive.namelist()}
+            missing = sorted(required - set(members))
+            if missing:
+                raise SpecError(f"has no array {missing[0]!r}", source=source)
+            arrays = {}
+            for key, name in members.items():
+                if key not in expected:
+                    raise SpecError(f"unexpected array {key!r}", source=source)
+                with archive.open(name) as handle:
+                    version = np.lib.format.read_magic(handle)
+                    if version not in ((1, 0), (2, 0)):
+                        raise SpecError(f"array {key!r}: unsupported .npy version {version}", source=source)
+                    shape, _, dtype = (np.lib.format.read_array_header_1_0(handle) if version == (1, 0)
+                                       else np.lib.format.read_array_header_2_0(handle))
+                wanted = expected[key]
+                if dtype.hasobject or len(shape) != len(wanted) or any(
+                        w is not None and n != w for n, w in zip(shape, wanted)) or \
+                        int(np.prod(shape, dtype=np.int64)) * dtype.itemsize > MAX_RESULT_FILE_BYTES:
+                    raise SpecError(f"array {key!r} has shape {shape} of {dtype}, not the problem's "
+                                    f"{tuple('any' if w is None else w for w in wanted)}", source=source)
+                with archive.open(name) as handle:
+                    arrays[key] = np.lib.format.read_array(handle, allow_pickle=False)
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as error:
+        if isinstance(error, SpecError):
+            raise
+        raise SpecError(f"not a readable npz file: {str(error).splitlines()[0] if str(error) else type(error).__name__}",
+                        source=source) from None
+    return arrays

@@ -1,0 +1,170 @@
+"""Result directories: written all at once, read back by Result.load with their hashes checked."""
+
+from __future__ import annotations
+
+import io
+import json
+import warnings
+import zipfile
+
+import numpy as np
+import pytest
+
+import popocp
+from popocp import Result, SpecError, cli
+from popocp.spec import limits
+
+from .conftest import PAPER_SPEC
+
+COARSE = ["discretization.cells=20", "multistart.shifts=[]"]
+
+
+@pytest.fixture(scope="module")
+def result() -> Result:
+    return popocp.solve(popocp.load(PAPER_SPEC, COARSE), "indirect")
+
+
+@pytest.fixture
+def saved(result, tmp_path):
+    return result.save(tmp_path / "r", figures=False)
+
+
+@pytest.fixture(autouse=True)
+def _restore_process_state(monkeypatch, tmp_path):
+    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)
+    monkeypatch.chdir(tmp_path)
+
+
+def load_error(directory) -> SpecError:
+    with pytest.raises(SpecError) as info:
+        Result.load(directory)
+    assert "\n" not in str(info.value)
+    return info.value
+
+
+def test_round_trip(result, saved):
+    back = Result.load(saved)
+    assert back.problem.sha256 == result.problem.sha256 and back.problem.source == str(saved / "spec.yaml")
+    np.testing.assert_array_equal(back.controls, result.controls)
+    np.testing.assert_array_equal(back.rho, result.rho)
+    np.testing.assert_array_equal(back.multipliers, result.multipliers)
+    np.testing.assert_array_equal(back.cost_history, result.cost_history)
+    saved_summary, loaded = result.summary(), back.summary()
+    assert {**loaded, "spec": "", "starts": []} == {**saved_summary, "spec": "", "starts": []}  # J, status, grid, ...
+    winner = saved_summary["starts"][result.winner]
+    assert loaded["starts"] == [{**winner, "presolve": None}] and back.iterations == result.iterations
+    files = json.loads((saved / "summary.json").read_text())["files"]
+    assert sorted(files) == ["controls.csv", "cost_history.csv", "density.npz", "spec.yaml"]
+
+
+def test_save_leaves_no_temporary_files_and_replaces_an_old_result(result, saved):
+    (saved / "check.json").write_text("{}")  # written by popocp check into the result directory
+    result.save(saved, figures=False)
+    assert not (saved / "check.json").exists()
+    assert sorted(p.name for p in saved.parent.iterdir()) == ["r"]
+    assert Result.load(saved).J == result.J
+
+
+def test_save_refuses_to_replace_a_directory_that_is_not_a_result(result, tmp_path):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("precious")
+    with pytest.raises(SpecError, match="not a popocp result"):
+        result.save(mine)
+    assert (mine / "notes.txt").read_text() == "precious"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine"]
+
+
+def test_save_into_an_empty_directory_and_onto_a_file(result, tmp_path):
+    (tmp_path / "empty").mkdir()
+    assert Result.load(result.save(tmp_path / "empty", figures=False)).J == result.J
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(SpecError, match="not a directory"):
+        result.save(tmp_path / "file")
+
+
+def test_an_interrupted_save_leaves_nothing(result, tmp_path, monkeypatch):
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("popocp.optimize.result.write_npz", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        result.save(tmp_path / "r", figures=False)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("name", ["controls.csv", "density.npz", "spec.yaml"])
+def test_a_missing_file_is_an_incomplete_directory(saved, name):
+    (saved / name).unlink()
+    assert f"incomplete result directory: {name} is missing" in str(load_error(saved))
+
+
+def test_a_file_of_another_run_is_refused(result, saved, tmp_path):
+    other = popocp.solve(popocp.load(PAPER_SPEC, COARSE), "indirect", guess=np.zeros_like(result.controls))
+    other.save(tmp_path / "other", figures=False)
+    (saved / "controls.csv").write_bytes((tmp_path / "other" / "controls.csv").read_bytes())
+    error = load_error(saved)
+    assert error.source == str(saved / "controls.csv") and "does not match the hash" in error.reason
+
+
+@pytest.mark.parametrize("content", [b"", b"PK\x03\x04 truncated"])
+def test_an_empty_or_truncated_npz_is_refused(saved, content):
+    (saved / "density.npz").write_bytes(content)
+    assert "does not match the hash" in load_error(saved).reason
+
+
+def rehash(directory, name):
+    """Make summary.json agree with a file changed on purpose (as a crafted directory would)."""
+    import hashlib
+
+    summary = json.loads((directory / "summary.json").read_text())
+    summary["files"][name] = hashlib.sha256((directory / name).read_bytes()).hexdigest()
+    (directory / "summary.json").write_text(json.dumps(summary))
+
+
+def test_a_truncated_npz_with_a_matching_hash_is_refused(saved):
+    (saved / "density.npz").write_bytes((saved / "density.npz").read_bytes()[:1000])
+    rehash(saved, "density.npz")
+    assert "not a readable npz file" in load_error(saved).reason
+
+
+def test_a_zip_bomb_npz_is_refused_by_its_header(saved):
+    """A 16 MB zip of a huge array used to be loaded in full."""
+    shape = (3, 21, limits.MAX_RESULT_FILE_BYTES)  # 8·6.3e9 bytes announced by the header
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False, "shape": shape})
+    with zipfile.ZipFile(saved / "density.npz", "w", zipfile.ZIP_DEFLATED) as archive:
+        with archive.open("rho.npy", "w", force_zip64=True) as member:  # read first
+            member.write(header.getvalue())
+            member.write(bytes(1 << 20))
+        for key in ("x", "t", "states", "shape", "multipliers"):
+            archive.writestr(f"{key}.npy", b"")
+    rehash(saved, "density.npz")
+    error = load_error(saved)
+    assert "array 'rho' has shape (3, 21, 100000000)" in error.reason and error.source == str(saved / "density.npz")
+
+
+@pytest.mark.parametrize("content", ["[]", "", "{\"popocp_version\": \"0\"}", "nonsense", "{\"files\": 3}"])
+def test_a_corrupt_summary_is_refused(saved, content):
+    (saved / "summary.json").write_text(content)
+    error = load_error(saved)
+    assert error.source == str(saved / "summary.json")
+
+
+def test_not_a_result_directory(tmp_path):
+    assert "not a result directory (no summary.json)" in load_error(tmp_path).reason
+
+
+@pytest.mark.parametrize("command", [["check"], ["simulate", "--robots", "10"]])
+@pytest.mark.parametrize("damage", ["empty npz", "summary []", "missing controls"])
+def test_check_and_simulate_on_a_corrupt_directory_are_one_line(saved, capsys, command, damage):
+    if damage == "empty npz":
+        (saved / "density.npz").write_bytes(b"")
+    elif damage == "summary []":
+        (saved / "summary.json").write_text("[]")
+    else:
+        (saved / "controls.csv").unlink()
+    code = cli.main([command[0], str(saved), *command[1:]])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err
+    assert len(err.splitlines()) == 1 and err.startswith(f"popocp: error: {saved}")
