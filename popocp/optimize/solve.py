@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import math
+import signal
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -18,7 +22,8 @@ from popocp.optimize.reduced import ReducedProblem
 from popocp.optimize.result import Result, Start
 from popocp.optimize.solution import Solution
 from popocp.optimize.switching import schedule_switching_times
-from popocp.spec.problem import Problem
+from popocp.spec.limits import MAX_RK4_STEPS
+from popocp.spec.problem import Problem, grid_label
 
 
 @dataclass(frozen=True)
@@ -51,12 +56,51 @@ class Evaluation:
 
 
 def reduced_problem(problem: Problem, cells: int | tuple[int, ...] | None = None) -> ReducedProblem:
-    """The discretised problem on the spec's grid (or with ``cells`` cells per axis)."""
+    """The discretised problem on the spec's grid (or with ``cells`` cells per axis).
+
+    Raises
+    ------
+    SpecError
+        If the automatic RK4 step count makes more than
+        :data:`~popocp.spec.limits.MAX_RK4_STEPS` steps per sweep, naming the
+        setting that causes it (a rate, a control bound or a velocity), or if
+        a discretised array is not finite (see :meth:`Problem.discretize`).
+    """
     disc = problem.discretize(cells=cells)
     steps = problem.transcription.steps_per_interval
     if steps is None or cells is not None:
-        steps = disc.rk4_steps(problem.interval)
+        steps = _automatic_steps(problem, disc)
     return ReducedProblem(disc, problem.intervals, problem.horizon, problem.objective.on(disc, problem.interval), steps)
+
+
+def _automatic_steps(problem: Problem, disc) -> int:
+    """``disc.rk4_steps`` for one control interval, within MAX_RK4_STEPS per sweep (else a SpecError on the cause)."""
+    try:
+        with np.errstate(over="ignore"):
+            steps = disc.rk4_steps(problem.interval)
+    except OverflowError:  # an infinite stiffness estimate
+        steps = math.inf
+    if problem.intervals * steps <= MAX_RK4_STEPS:
+        return steps
+    spacing = np.array([axis.dx for axis in disc.grid.axes])
+    transport = disc.max_speeds @ (1.0 / spacing)  # per state: Σ_axes max|v| / Δ
+    with np.errstate(over="ignore"):
+        rate = problem.model.max_exit_rate()
+    if rate >= np.max(transport):
+        sources = [(t.constant if t.control is None else problem.controls[t.control].upper,
+                    ("transitions", j, "rate") if t.control is None else ("controls", t.control, "max"))
+                   for j, t in enumerate(problem.transitions)]
+        path = max(sources, key=lambda item: item[0])[1]
+        cause = f"the largest rate out of a state, {rate:.3g} per unit time"
+    else:
+        i = int(np.argmax(transport))
+        path = ("states", i, "velocity")
+        cause = f"speed / cell width = {transport[i]:.3g} of state {problem.state_names[i]}"
+    label = grid_label(disc.grid.shape)
+    shown = f"{float(steps):.3g}" if steps > 1e6 else str(steps)
+    raise problem.error(path, f"{problem.intervals} intervals × {shown} automatic RK4 steps per interval on "
+                              f"the {label}-cell grid exceed {MAX_RK4_STEPS:,} steps per sweep (the limit); "
+                              f"the steps follow from {cause}")
 
 
 def _evaluation(problem: Problem, reduced: ReducedProblem, controls: np.ndarray) -> Evaluation:
@@ -184,13 +228,16 @@ def solve(
         starts.append(Start(label, point.J, point.J_eps, solution))
 
     try:
-        for label, start in guesses:
-            run(label, start)
-        first_best = _best(starts).solution.controls
-        model = problem.model
-        for shift in problem.multistart.shifts if multistart else ():
-            run(f"best shifted by {shift:+d} intervals",
-                shifted(first_best, shift, model.control_lower, model.control_upper))
+        with _interruptible() as interrupted:
+            for label, start in guesses:
+                run(label, start)
+                interrupted()
+            first_best = _best(starts).solution.controls
+            model = problem.model
+            for shift in problem.multistart.shifts if multistart else ():
+                run(f"best shifted by {shift:+d} intervals",
+                    shifted(first_best, shift, model.control_lower, model.control_upper))
+                interrupted()
     except SpecError as error:  # e.g. the NLP solver rejected an option: name the spec it came from
         if error.source != "<spec>":
             raise
@@ -235,6 +282,38 @@ def _best(starts: list[Start]) -> Start:
         if start.J_eps > best.J_eps + 1e-9 * abs(best.J_eps):
             best = start
     return best
+
+
+@contextlib.contextmanager
+def _interruptible() -> Iterator[Callable[[], None]]:
+    """Make Ctrl-C stop a solve even inside Ipopt; yields ``interrupted()``, to call after each start.
+
+    CasADi catches the KeyboardInterrupt raised in its Python callbacks and
+    ends Ipopt with ``NonIpopt_Exception_Thrown`` as if the start had failed.
+    While Python's own SIGINT handler is installed (in the main thread), a
+    handler that also records the interrupt replaces it, and ``interrupted()``
+    raises KeyboardInterrupt when one was recorded.
+    """
+    if threading.current_thread() is not threading.main_thread() or \
+            signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        yield lambda: None
+        return
+    seen = False
+
+    def handler(signum, frame):
+        nonlocal seen
+        seen = True
+        signal.default_int_handler(signum, frame)
+
+    def interrupted() -> None:
+        if seen:
+            raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, handler)
+    try:
+        yield interrupted
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def _solver(problem: Problem, method: str, transcription: str | type[Transcription] | None,
