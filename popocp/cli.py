@@ -1,14 +1,15 @@
 """Command line: ``popocp solve | compare | check | simulate | convergence | platoon``.
 
 Exit codes: 0 solved, 1 the solver did not converge (files are still
-written and ``status`` says why), 2 bad input (one line on stderr).
+written and ``status`` says why), 2 bad input (one line on stderr), 130
+interrupted (Ctrl-C; no result is written). Any other error is a bug and
+shows its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
-import math
 import os
 import sys
 import warnings
@@ -16,7 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from popocp._version import __version__
-from popocp.errors import SpecError
+from popocp.errors import SpecError, quote
 from popocp.optimize.registry import METHODS
 
 
@@ -32,7 +33,7 @@ def _parser() -> argparse.ArgumentParser:
 
     solve = commands.add_parser("solve", help="solve a problem and write summary.json, controls.csv, density.npz, figures")
     common(solve)
-    solve.add_argument("-o", "--output", type=Path, help="output directory (default: runs/<problem name>)")
+    solve.add_argument("-o", "--output", help="output directory (default: runs/<problem name>)")
     solve.add_argument("--method", choices=list(METHODS), default="direct",
                        help="; ".join(f"{name}: {text}" for name, text in METHODS.items()))
     solve.add_argument("--guess", type=Path, metavar="CONTROLS.csv", help="initial guess (replaces the spec's)")
@@ -42,15 +43,15 @@ def _parser() -> argparse.ArgumentParser:
 
     comp = commands.add_parser("compare", help="direct and indirect method side by side on the same grid")
     common(comp)
-    comp.add_argument("-o", "--output", type=Path, help="output directory (default: runs/<problem name>-compare)")
+    comp.add_argument("-o", "--output", help="output directory (default: runs/<problem name>-compare)")
 
     def controlled(sub: argparse.ArgumentParser) -> None:
         sub.add_argument("source", type=Path, help="a result directory (from popocp solve) or a spec (with --controls)")
         sub.add_argument("--controls", type=Path, metavar="FILE.csv", help="controls to use with SPEC")
         sub.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
                          help="override a spec value")
-        sub.add_argument("-o", "--output", type=Path, help="output directory (default: the result directory, "
-                                                            "or runs/<problem name>-<command>)")
+        sub.add_argument("-o", "--output", help="output directory (default: the result directory, "
+                                                "or runs/<problem name>-<command>)")
 
     chk = commands.add_parser("check", help="minimum-principle check of a result directory or of SPEC --controls FILE")
     controlled(chk)
@@ -66,7 +67,7 @@ def _parser() -> argparse.ArgumentParser:
     common(conv)
     conv.add_argument("--cells", type=int, nargs="+", help="cell counts (default: 50 100 200 400)")
     conv.add_argument("--schemes", nargs="+", help="schemes (default: upwind1 upwind3 upwind5)")
-    conv.add_argument("-o", "--output", type=Path, help="output directory (default: runs/<problem name>-convergence)")
+    conv.add_argument("-o", "--output", help="output directory (default: runs/<problem name>-convergence)")
 
     from popocp.platoon.cli import add_parser as add_platoon_parser
 
@@ -85,9 +86,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SpecError as error:
         print(f"popocp: error: {error}", file=sys.stderr)
         return 2
-    except OSError as error:  # e.g. -o names an existing file or an unwritable place
-        print(f"popocp: error: {error.filename or ''}: {error.strerror or error}", file=sys.stderr)
-        return 2
+    except KeyboardInterrupt:
+        print("popocp: interrupted", file=sys.stderr)
+        return 130
+
+
+def output_directory(given: str | None, default: Path) -> Path:
+    """The directory of ``-o`` (``default`` without it); an empty name is refused, not read as the current directory.
+
+    Raises
+    ------
+    SpecError
+        For ``-o ''``.
+    """
+    if given is None:
+        return default
+    if not given.strip():
+        raise SpecError("-o: the output directory name is empty (give a directory, e.g. -o runs/mine)",
+                        source="command line")
+    return Path(given)
 
 
 def _platoon(args) -> int:
@@ -112,6 +129,7 @@ def _solve(args) -> int:
     from popocp.optimize.solve import solve
 
     problem = _load(args)
+    directory = output_directory(args.output, Path("runs") / problem.name)
     if not args.no_figures:
         preload_pyplot()
     guess = None
@@ -119,7 +137,7 @@ def _solve(args) -> int:
         guess = read_controls(args.guess, problem)
     result = solve(problem, args.method, guess=guess, verbose=not args.quiet,
                    announce=lambda message: print(f"popocp: {message}", flush=True))
-    directory = result.save(args.output or Path("runs") / problem.name, figures=not args.no_figures)
+    result.save(directory, figures=not args.no_figures)
     if args.animation:
         from popocp.plotting.animation import save_gif
 
@@ -153,8 +171,8 @@ def _compare(args) -> int:
     from popocp.plotting.figures import save_figure
 
     problem = _load(args)
+    directory = output_directory(args.output, Path("runs") / f"{problem.name}-compare")
     comparison = compare(problem, announce=lambda message: print(f"popocp: {message}", flush=True))
-    directory = args.output or Path("runs") / f"{problem.name}-compare"
     comparison.direct.save(directory / "direct")
     comparison.indirect.save(directory / "indirect")
     save_figure(comparison.plot(), directory / "compare.png")
@@ -167,13 +185,15 @@ def _compare(args) -> int:
 def _controlled_source(args, command: str):
     """``(problem, controls, multipliers, multipliers_source, output directory)`` of ``check``/``simulate``."""
     from popocp.io import read_controls
-    from popocp.analysis.pmp import load_result_dir
+    from popocp.optimize.result import Result
     from popocp.spec.problem import load
 
     if args.source.is_dir():
         if args.controls is not None:
             raise SpecError("--controls is for a spec, not a result directory", source=str(args.source))
-        problem, controls, multipliers, source = load_result_dir(args.source)
+        result = Result.load(args.source)
+        problem, controls = result.problem, result.controls
+        multipliers, source = result.multipliers, result.multipliers_source
         if args.settings:
             changed = problem.with_settings(args.settings)
             if (changed.intervals, changed.horizon, changed.control_names) != \
@@ -181,22 +201,26 @@ def _controlled_source(args, command: str):
                 raise SpecError("--set may not change intervals, horizon or controls of a result's controls",
                                 source=str(args.source))
             problem = changed
-        return problem, controls, multipliers, source, args.output or args.source
+        return problem, controls, multipliers, source, output_directory(args.output, args.source)
     if args.controls is None:
         raise SpecError("give a result directory, or a spec with --controls FILE.csv", source=str(args.source))
     problem = load(args.source, args.settings)
     controls = read_controls(args.controls, problem)
-    return problem, controls, None, "", args.output or Path("runs") / f"{problem.name}-{command}"
+    return problem, controls, None, "", output_directory(args.output, Path("runs") / f"{problem.name}-{command}")
 
 
 def _check(args) -> int:
     from popocp.io import write_json
     from popocp.plotting.figures import save_figure
     from popocp.analysis.pmp import CheckOptions, check
+    from popocp.spec.limits import MAX_CELLS
 
     if args.cells is not None and args.cells < 1:
         raise SpecError(f"--cells must be positive (got {args.cells})", source="command line")
     problem, controls, multipliers, source, directory = _controlled_source(args, "check")
+    if args.cells is not None and args.cells ** problem.dimension > MAX_CELLS:
+        raise SpecError(f"--cells {args.cells} gives {args.cells ** problem.dimension:,} cells, above {MAX_CELLS:,} "
+                        f"(the limit)", source="command line")
     report = check(problem, controls, multipliers, source, CheckOptions(cells=args.cells))
     write_json(directory / "check.json", report.summary())
     save_figure(report.plot(), directory / "check.png")
@@ -206,19 +230,18 @@ def _check(args) -> int:
 
 
 def _simulate(args) -> int:
-    from popocp.analysis.agents import simulate
+    from popocp.analysis.agents import check_arguments, simulate
     from popocp.io import write_json
     from popocp.plotting.figures import save_figure
 
     if args.robots < 2:
         raise SpecError(f"--robots must be at least 2 (got {args.robots})", source="command line")
-    if args.dt is not None and not (math.isfinite(args.dt) and args.dt > 0):
-        raise SpecError(f"--dt must be a positive number (got {args.dt})", source="command line")
     problem, controls, _, _, directory = _controlled_source(args, "simulate")
     try:
-        run = simulate(problem, controls, robots=args.robots, seed=args.seed, dt=args.dt)
+        check_arguments(problem, args.robots, args.seed, args.dt)
     except ValueError as error:
         raise SpecError(str(error), source="command line") from None
+    run = simulate(problem, controls, robots=args.robots, seed=args.seed, dt=args.dt)
     write_json(directory / "simulate.json", run.summary())
     save_figure(run.plot(), directory / "simulate.png")
     print(run.text())
@@ -235,14 +258,18 @@ def _convergence(args) -> int:
     cells = args.cells or list(DEFAULT_CELLS)
     if any(c < 1 for c in cells) or any(b <= a for a, b in itertools.pairwise(cells)):
         raise SpecError("--cells must be positive and strictly increasing", source="command line")
+    try:
+        problem.with_settings({"discretization.cells": cells[-1]})  # the limits of the finest grid
+    except SpecError as error:
+        raise SpecError(f"{cells[-1]}: {error.reason}", source="--cells") from None
     schemes = args.schemes or list(SCHEMES)
     unknown = [s for s in schemes if s not in SCHEMES]
     if unknown:
-        raise SpecError(f"unknown scheme {unknown[0]!r} (allowed: {', '.join(SCHEMES)})", source="--schemes")
+        raise SpecError(f"unknown scheme {quote(unknown[0])} (allowed: {', '.join(SCHEMES)})", source="--schemes")
+    directory = output_directory(args.output, Path("runs") / f"{problem.name}-convergence")
     study = convergence(problem, cells, schemes, announce=lambda m: print(f"popocp: {m}", flush=True))
     table = study.table()
     print(table)
-    directory = args.output or Path("runs") / f"{problem.name}-convergence"
     write_atomic(directory / "convergence.md", table + "\n")
     write_json(directory / "convergence.json", {"spec": str(args.spec), **study.summary()})
     print(f"written to {directory}")

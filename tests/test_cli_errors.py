@@ -6,9 +6,12 @@ Every case here fails while loading or validating, before any optimisation start
 from __future__ import annotations
 
 import copy
+import errno
 import os
+import signal
 import subprocess
 import sys
+import time
 import warnings
 from pathlib import Path
 
@@ -207,3 +210,78 @@ def test_controls_outside_their_bounds_are_refused_with_the_line(tmp_path, capsy
     code, _, err = run(capsys, ["simulate", str(PAPER), "--controls", str(csv), "--robots", "10"])
     assert code == 2
     assert_one_error_line(err, f"{csv}:6", "u1 = -5 is outside its bounds [0, 2]")
+
+
+def test_ctrl_c_during_ipopt_stops_the_run_with_exit_130(tmp_path):
+    """CasADi caught the KeyboardInterrupt inside Ipopt: the start failed, the others ran, and the exit was 0."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
+    out = tmp_path / "r"
+    proc = subprocess.Popen([sys.executable, "-m", "popocp.cli", "solve", str(PAPER), "-o", str(out), "--no-figures",
+                             "--set", "discretization.cells=800", "--set", "transcription.presolve=none"],
+                            cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        for line in proc.stdout:
+            if line.startswith("popocp: start 'spec guess'"):  # Ipopt starts right after this line
+                break
+        time.sleep(3)
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=300)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, stderr
+    assert stderr.splitlines()[-1] == "popocp: interrupted" and "Traceback" not in stderr
+    assert "start 'best shifted" not in stdout  # no further start ran
+    assert not out.exists() and not list(tmp_path.glob(".r.*"))  # no result, no leftovers
+
+
+@pytest.mark.parametrize("argv", [["solve", PAPER, "-o", ""], ["convergence", PAPER, "-o", " "],
+                                  ["platoon", ROOT / "problems" / "platoon_path.yaml", "-o", ""]])
+def test_an_empty_output_directory_is_refused(capsys, tmp_path, argv):
+    code, out, err = run(capsys, argv)
+    assert code == 2 and out == ""
+    assert_one_error_line(err, "the output directory name is empty")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    ("argv", "wanted"),
+    [(["check", PAPER, "--controls", "c.csv", "--cells", "100000000"], "--cells 100000000 gives"),
+     (["convergence", PAPER, "--cells", "50", "100000000"], "--cells: 100000000: 100,000,000 cells, above"),
+     (["simulate", PAPER, "--controls", "c.csv", "--robots", "1000000000000"], "robots must be from 1 to"),
+     (["simulate", PAPER, "--controls", "c.csv", "--robots", "10", "--seed", "-1"], "seed must be >= 0"),
+     (["simulate", "x.yaml", "--controls", "c.csv", "--robots", "10", "--dt", "1e-300"], "RK4 steps per robot"),
+     (["simulate", "x.yaml", "--controls", "c.csv", "--robots", "10"], "choose the RK4 step"),
+     (["solve", PAPER, "--set", "transitions[3].rate=1e300", "--quiet"], "transitions[3].rate: 100 intervals ×"),
+     (["platoon", ROOT / "problems" / "platoon_path.yaml", "--set", "duration=1e6", "--set", "dt=1e-3"],
+      "dt: duration / dt = 1e+09 steps, above 1,000,000")],
+)
+def test_sizes_beyond_their_limits_on_the_command_line(tmp_path, capsys, argv, wanted):
+    write_controls_csv(tmp_path / "c.csv", ("u1", "u2", "u3"), 3.0, np.full((100, 3), 0.5))
+    write_spec(tmp_path, lambda d: d["states"][0].update(velocity="-k1 * (1 + x / 100)"), name="x.yaml")
+    code, out, err = run(capsys, argv)
+    assert code == 2
+    assert_one_error_line(err, wanted)
+    assert not (tmp_path / "runs").exists()
+
+
+def test_a_full_disk_names_the_file(tmp_path, capsys, monkeypatch):
+    """The message used to be 'popocp: error: : No space left on device'."""
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fsync", full)
+    code, _, err = run(capsys, ["check", PAPER, "--controls", PAPER.parent / "paper_fig3_schedule.csv",
+                                "--set", "discretization.cells=20", "-o", tmp_path / "out"])
+    assert code == 2
+    assert_one_error_line(err, f"{tmp_path / 'out' / 'check.json'}: cannot write: No space left on device")
+
+
+def test_an_unexpected_error_is_a_traceback_not_exit_2(monkeypatch):
+    """main used to turn every OSError (and simulate every ValueError) into exit 2, hiding bugs."""
+    def broken(*args, **kwargs):
+        raise OSError("a bug")
+
+    monkeypatch.setattr("popocp.analysis.agents.simulate", broken)
+    with pytest.raises(OSError, match="a bug"):
+        cli.main(["simulate", str(PAPER), "--controls", str(PAPER.parent / "paper_fig3_schedule.csv"),
+                  "--robots", "10"])

@@ -42,9 +42,9 @@ import numpy as np
 
 from popocp.discretize.grid import Grid, PlaneGrid
 from popocp.optimize.result import SNAPSHOT_FRACTIONS, Result, problem_and_controls
-from popocp.spec.problem import grid_label
 from popocp.optimize.solve import evaluate, reduced_problem
-from popocp.spec.problem import Problem
+from popocp.spec.limits import MAX_ROBOT_STEPS, MAX_ROBOTS, MAX_RK4_STEPS
+from popocp.spec.problem import Problem, grid_label
 
 #: Cells of the grid the initial positions are sampled from, on an interval.
 SAMPLING_CELLS = 100_000
@@ -226,13 +226,14 @@ def simulate(
     Raises
     ------
     ValueError
-        Without controls, for fewer than one robot, bad ``bins``, or a missing
-        (or non-positive, non-finite) ``dt`` when a velocity varies in space.
+        Without controls, for bad ``bins``, or for ``robots``, ``seed`` or ``dt``
+        that :func:`check_arguments` refuses.
+    SpecError
+        If an initial density's cell averages on the sampling grid are not finite.
     """
     clock = time.perf_counter()
     problem, controls = problem_and_controls(source, controls)
-    if robots < 1:
-        raise ValueError(f"robots must be positive (got {robots})")
+    check_arguments(problem, robots, seed, dt)
     motion = _motion(problem, dt)
     edges = _bin_edges(problem, bins)
     rng = np.random.default_rng(seed)
@@ -282,15 +283,40 @@ class _Motion:
         return list(_rk4(np.stack(start, axis=1), q, duration, self.fields, self.dt, domain).T)
 
 
-def _motion(problem: Problem, dt: float | None) -> _Motion:
-    """Exact moves when every velocity component is constant, else RK4 with the (checked) step ``dt``."""
+def check_arguments(problem: Problem, robots: int, seed: int, dt: float | None) -> None:
+    """Check the arguments of :func:`simulate` before anything is allocated.
+
+    Raises
+    ------
+    ValueError
+        For ``robots`` outside 1 … :data:`~popocp.spec.limits.MAX_ROBOTS`, a
+        negative ``seed``, or, when a velocity varies in space, a missing,
+        non-positive or non-finite ``dt``, or one that makes more RK4 steps
+        than :data:`~popocp.spec.limits.MAX_RK4_STEPS` per robot over the horizon
+        or :data:`~popocp.spec.limits.MAX_ROBOT_STEPS` robot-steps.
+    """
+    if not 1 <= robots <= MAX_ROBOTS:
+        raise ValueError(f"robots must be from 1 to {MAX_ROBOTS:,} (got {robots})")
+    if seed < 0:
+        raise ValueError(f"the seed must be >= 0 (got {seed})")
     if all(component.is_constant() for s in problem.states for component in s.velocity):
-        return _Motion(speeds=tuple(np.array([float(s.velocity[a]()) for s in problem.states])
-                                    for a in range(problem.dimension)))
+        return
     if dt is None or not (math.isfinite(dt) and dt > 0):
         where = "x" if problem.dimension == 1 else "the position"
         raise ValueError(f"a velocity depends on {where}: choose the RK4 step for the positions with dt > 0 "
                          f"(got {dt})")
+    steps = problem.intervals * math.ceil(min(problem.interval / dt, 1e300))
+    if steps > MAX_RK4_STEPS or steps * robots > MAX_ROBOT_STEPS:
+        raise ValueError(f"dt = {dt:g} makes {float(steps):.3g} RK4 steps per robot over the horizon for "
+                         f"{robots:,} robots (the limits: {MAX_RK4_STEPS:,} steps, {MAX_ROBOT_STEPS:.0e} "
+                         f"robot-steps); choose a larger dt or fewer robots")
+
+
+def _motion(problem: Problem, dt: float | None) -> _Motion:
+    """Exact moves when every velocity component is constant, else RK4 with the step ``dt`` (see check_arguments)."""
+    if all(component.is_constant() for s in problem.states for component in s.velocity):
+        return _Motion(speeds=tuple(np.array([float(s.velocity[a]()) for s in problem.states])
+                                    for a in range(problem.dimension)))
     return _Motion(fields=tuple(_field(velocity) for velocity in problem.model.velocities), dt=float(dt))
 
 
@@ -315,8 +341,13 @@ def _bin_edges(problem: Problem, bins: int | Sequence[int] | None) -> tuple[np.n
 def _initial(problem: Problem, robots: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """States ``(robots,)`` and positions ``(robots, D)`` drawn from the initial densities."""
     grid = problem.grid(SAMPLING_CELLS if problem.dimension == 1 else PLANE_SAMPLING_CELLS)
-    masses = np.concatenate([_sampling_masses(grid, s.initial, density)
-                             for s, density in zip(problem.states, problem.model.initial_densities)])
+    masses = []
+    for i, (s, density) in enumerate(zip(problem.states, problem.model.initial_densities)):
+        masses.append(_sampling_masses(grid, s.initial, density))
+        if not np.all(np.isfinite(masses[-1])):
+            raise problem.error(("states", i, "initial"), f"cell averages are not finite on the "
+                                                          f"{grid_label(grid.shape)}-cell sampling grid")
+    masses = np.concatenate(masses)
     cdf = np.cumsum(masses)
     picks = np.searchsorted(cdf, rng.random(robots) * cdf[-1], side="right")
     picks = np.minimum(picks, cdf.size - 1)
