@@ -39,7 +39,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     sub.add_argument("scenario", type=Path, help="platoon scenario (YAML)")
     sub.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
                      help="override a scenario value, e.g. duration=10 or combination.method=dls")
-    sub.add_argument("-o", "--output", type=Path, help="output directory (default: runs/<scenario name>)")
+    sub.add_argument("-o", "--output", help="output directory (default: runs/<scenario name>)")
     sub.add_argument("--no-compare", action="store_true", help="run only the scenario's own combination")
     sub.add_argument("--no-figures", action="store_true", help="skip the PNG figures and the animation")
     sub.add_argument("--no-animation", action="store_true", help="skip the animation")
@@ -48,11 +48,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
 
 def run(args: argparse.Namespace) -> int:
     """Run the ``platoon`` verb (see the module docstring)."""
+    from popocp.cli import output_directory
     from popocp.io import write_atomic, write_json, write_npz
     from popocp.platoon.scenario import load
     from popocp.platoon.simulate import simulate
 
     scenario = load(args.scenario, args.settings)
+    directory = output_directory(args.output, Path("runs") / scenario.name)
     if not args.no_figures:
         from popocp.plotting.figures import preload
 
@@ -62,7 +64,6 @@ def run(args: argparse.Namespace) -> int:
     for combination in combinations:
         print(f"popocp: platoon {scenario.name}: {combination.label}", flush=True)
         runs.append(simulate(scenario, combination))
-    directory = args.output or Path("runs") / scenario.name
     rows = [r.summary() for r in runs]
     table = markdown_table(rows)
     write_json(directory / "summary.json", {

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from popocp.spec.limits import MAX_FRAMES, MAX_PLATOON_STEPS, MAX_VEHICLES
 from popocp.spec.loading import apply_overrides
 from popocp.platoon import tasks as task_functions
 from popocp.platoon.pinv import METHODS
@@ -290,6 +291,12 @@ def build_scenario(data: Any, source: str = "<scenario>", lines: Mapping[tuple, 
     validate(data, package_schema("popocp.platoon"), fail, "a scenario")
 
     duration, dt = float(data["duration"]), float(data["dt"])
+    if not duration / dt <= MAX_PLATOON_STEPS:
+        raise fail(("dt",), f"duration / dt = {duration / dt:.3g} steps, above {MAX_PLATOON_STEPS:,} (the limit)")
+    for path, count, limit in ((("vehicles", "positions"), len(data["vehicles"]["positions"]), MAX_VEHICLES),
+                               (("frames",), data.get("frames", DEFAULTS["frames"]), MAX_FRAMES)):
+        if count > limit:
+            raise fail(path, f"{int(count):,} {path[-1]}, above {limit:,} (the limit)")
     steps = round(duration / dt)
     if steps < 1 or abs(steps * dt - duration) > 1e-9 * duration:
         raise fail(("dt",), f"duration {duration:g} must be a positive whole number of steps dt = {dt:g}")

@@ -72,3 +72,9 @@ functional weights, face velocities), so that sums and products of them stay fin
 MAX_PLATOON_STEPS = 1_000_000
 """Most time steps ``duration / dt`` of a platoon scenario."""
 
+MAX_VEHICLES = 1_000
+"""Most vehicles of a platoon scenario (``vehicles.positions``)."""
+
+MAX_FRAMES = 1_000
+"""Most frames of a platoon scenario's animation (``frames``)."""
+
