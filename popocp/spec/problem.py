@@ -258,8 +258,16 @@ class Problem:
         return _field(expression, self.dimension)
 
     def grid(self, cells: int | tuple[int, ...] | None = None) -> Grid | PlaneGrid:
-        """The spec's grid, or one with ``cells`` cells per axis (an int: the same on every axis)."""
+        """The spec's grid, or one with ``cells`` cells per axis (an int: the same on every axis).
+
+        Raises
+        ------
+        ValueError
+            For more than :data:`~popocp.spec.limits.MAX_CELLS` cells (the spec's own grids are checked when it is built).
+        """
         shape = self.discretization.shape if cells is None else _shape(cells, self.dimension)
+        if math.prod(shape) > limits.MAX_CELLS:
+            raise ValueError(f"{grid_label(shape)} cells, above {limits.MAX_CELLS:,} (the limit)")
         axes = [Grid(low, high, n) for (low, high), n in zip(self.domain, shape)]
         return axes[0] if self.dimension == 1 else PlaneGrid(*axes)
 
