@@ -134,3 +134,14 @@ def test_ipopt_options_read_numbers_written_without_a_dot():
     assert options["ipopt.mu_init"] == 1e-9 and isinstance(options["ipopt.mu_init"], float)
     assert options["ipopt.max_iter"] == 50 and isinstance(options["ipopt.max_iter"], int)
     assert options["ipopt.mu_strategy"] == "adaptive"
+
+
+def test_an_ipopt_opt_file_in_the_current_directory_is_not_read(tmp_path, monkeypatch):
+    """Ipopt read ./ipopt.opt, so a file there could change the solve or make Ipopt write a file."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "ipopt.opt").write_text("output_file written_by_ipopt.txt\nmax_iter 1\n")
+    problem = popocp.load(PAPER_SPEC, ["discretization.cells=20", "multistart.shifts=[]",
+                                       "transcription.presolve=none"])
+    result = popocp.solve(problem)
+    assert result.success and result.iterations > 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ipopt.opt"]
