@@ -154,9 +154,6 @@ def starting_guesses(problem: Problem) -> list[tuple[str, np.ndarray]]:
 #: better local optimum (it does on the paper's problem).
 WARM_START_IPOPT = {"mu_init": 1e-9, "mu_strategy": "monotone", "bound_push": 1e-10, "bound_frac": 1e-10}
 
-#: Ipopt reads ``ipopt.opt`` in the current directory unless told otherwise: a solve depends on the spec only.
-IPOPT_NO_OPTIONS_FILE = {"option_file_name": ""}
-
 #: Shifted starts are pulled this fraction of the way to the middle of the box.
 SHIFT_BLEND = 0.1
 
@@ -333,7 +330,7 @@ def _solver(problem: Problem, method: str, transcription: str | type[Transcripti
                         f"{chosen.name!r} transcription does not have (use transcription.method: multiple_shooting)",
                         source=problem.source, path="solver.name")
     presolve = problem.transcription.presolve
-    user = {**problem.solver.options, **(IPOPT_NO_OPTIONS_FILE if problem.solver.name == "ipopt" else {})}
+    user = problem.solver.options
     if presolve == "none":
         return (lambda reduced, start: _timed(chosen.solve, reduced, start, nlp, user, verbose), chosen.name)
 

@@ -53,8 +53,10 @@ class Ipopt:
     needs_stages = False
 
     #: The tight tolerance lets the ε term of eq. (15) decide the controls on intervals where J does not
-    #: depend on them.
-    DEFAULTS: ClassVar[dict[str, Any]] = {"tol": 1e-10, "max_iter": 500, "mu_strategy": "adaptive"}
+    #: depend on them. Ipopt reads ``ipopt.opt`` in the current directory unless told otherwise: a solve
+    #: depends on the spec only (and the spec may not name files, :data:`popocp.spec.problem.FILE_OPTIONS`).
+    DEFAULTS: ClassVar[dict[str, Any]] = {"tol": 1e-10, "max_iter": 500, "mu_strategy": "adaptive",
+                                          "option_file_name": ""}
 
     def options(self, user: Mapping[str, Any], verbose: bool) -> dict[str, Any]:
         """nlpsol options: defaults, then the user's Ipopt options (they win).
