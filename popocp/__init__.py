@@ -47,6 +47,9 @@ _PUBLIC = {
     "observed_order": "popocp.analysis.convergence",
     "richardson": "popocp.analysis.convergence",
     "read_controls": "popocp.io",
+    "closed_loop": "popocp.control.receding_horizon",
+    "ClosedLoopStudy": "popocp.control.receding_horizon",
+    "Disturbances": "popocp.control.disturbances",
 }
 
 __all__ = ["__version__", *_PUBLIC]
@@ -69,6 +72,8 @@ if TYPE_CHECKING:
     from popocp.analysis.compare import Comparison, compare
     from popocp.analysis.convergence import ConvergenceStudy, convergence, observed_order, richardson
     from popocp.analysis.pmp import CheckOptions, CheckReport, check
+    from popocp.control.disturbances import Disturbances
+    from popocp.control.receding_horizon import ClosedLoopStudy, closed_loop
     from popocp.errors import SpecError
     from popocp.io import read_controls
     from popocp.optimize.result import Result

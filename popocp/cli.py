@@ -69,6 +69,24 @@ def _parser() -> argparse.ArgumentParser:
     conv.add_argument("--schemes", nargs="+", help="schemes (default: upwind1 upwind3 upwind5)")
     conv.add_argument("-o", "--output", help="output directory (default: runs/<problem name>-convergence)")
 
+    loop = commands.add_parser("closed-loop", help="open against closed loop (re-planning from the observed robots) "
+                                                   "under disturbances, on common random numbers")
+    common(loop)
+    loop.add_argument("--robots", type=int, help="robots per replica (default: the spec's closed_loop, else 100000)")
+    loop.add_argument("--replicas", type=int, help="replicas (default 4)")
+    loop.add_argument("--seed", type=int, help="seed of every random stream (default 0)")
+    loop.add_argument("--replan-every", type=int, metavar="M", help="re-plan every M control intervals (default 5)")
+    loop.add_argument("--disturb", action="append", default=[], metavar="KEY=VALUE",
+                      help="speed_factor[.STATE], speed_spread, rate_factor, command_loss, failure_rate, "
+                           "observed_fraction, initial_shift (repeatable)")
+    loop.add_argument("--observe", choices=["full", "positions"], help="what the observer sees (default full)")
+    loop.add_argument("--estimate", action="store_true", default=None,
+                      help="also re-plan on speeds fitted to the observed displacements")
+    loop.add_argument("--method", choices=list(METHODS), default="direct", help="how the first plan is found")
+    loop.add_argument("--dt", type=float, help="RK4 step for positions (only for velocities that depend on the position)")
+    loop.add_argument("--no-figures", action="store_true", help="skip closed_loop.png")
+    loop.add_argument("-o", "--output", help="output directory (default: runs/<problem name>-closed-loop)")
+
     from popocp.platoon.cli import add_parser as add_platoon_parser
 
     add_platoon_parser(commands)
@@ -82,7 +100,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         return {"solve": _solve, "compare": _compare, "check": _check, "simulate": _simulate,
-                "convergence": _convergence, "platoon": _platoon}[args.command](args)
+                "convergence": _convergence, "closed-loop": _closed_loop, "platoon": _platoon}[args.command](args)
     except SpecError as error:
         print(f"popocp: error: {error}", file=sys.stderr)
         return 2
@@ -272,6 +290,21 @@ def _convergence(args) -> int:
     print(table)
     write_atomic(directory / "convergence.md", table + "\n")
     write_json(directory / "convergence.json", {"spec": str(args.spec), **study.summary()})
+    print(f"written to {directory}")
+    return 0
+
+
+def _closed_loop(args) -> int:
+    from popocp.control.receding_horizon import closed_loop
+
+    problem = _load(args)
+    directory = output_directory(args.output, Path("runs") / f"{problem.name}-closed-loop")
+    study = closed_loop(problem, robots=args.robots, replicas=args.replicas, seed=args.seed,
+                        replan_every=args.replan_every, disturbances=args.disturb, observe=args.observe,
+                        estimate=args.estimate, method=args.method, dt=args.dt,
+                        announce=lambda message: print(f"popocp: {message}", flush=True))
+    study.save(directory, figures=not args.no_figures)
+    print(study.table())
     print(f"written to {directory}")
     return 0
 

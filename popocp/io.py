@@ -2,19 +2,21 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
+import shutil
 import stat
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from popocp.errors import QUOTE_LENGTH, SpecError, shorten
-from popocp.spec.limits import MAX_CSV_BYTES
+from popocp.spec.limits import MAX_CSV_BYTES, MAX_RESULT_FILE_BYTES
 
 if TYPE_CHECKING:
     from popocp.spec.problem import Problem
@@ -92,6 +94,74 @@ def write_atomic(path: Path, data: bytes | str) -> None:
         if isinstance(error, OSError):
             raise write_error(path, error) from None
         raise
+
+
+def write_directory(directory: Path, marker: str, write: Callable[[Path], None]) -> Path:
+    """Write a result directory so that all of its files appear at once, or none.
+
+    ``write(staging)`` writes every file into a temporary sibling directory, which is then renamed to
+    ``directory``. An existing directory that holds a popocp ``marker`` file (a JSON object with
+    ``popocp_version``: a result of the same kind) is replaced with everything in it; an empty one is
+    replaced; any other is left alone and refused.
+
+    Returns
+    -------
+    pathlib.Path
+        ``directory``.
+
+    Raises
+    ------
+    SpecError
+        If ``directory`` is a file or a directory that is not such a result, or cannot be written.
+    """
+    replace = _replaceable(directory, marker)
+    try:
+        directory.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(dir=directory.parent, prefix=f".{directory.name}.", suffix=".tmp"))
+    except OSError as error:
+        raise write_error(directory, error) from None
+    try:
+        write(staging)
+        umask = os.umask(0)
+        os.umask(umask)
+        try:
+            os.chmod(staging, 0o777 & ~umask)  # mkdtemp creates 0700; give the directory the usual mode
+            if replace:
+                old = Path(tempfile.mkdtemp(dir=directory.parent, prefix=f".{directory.name}.", suffix=".old"))
+                os.replace(directory, old)
+                os.replace(staging, directory)
+                shutil.rmtree(old)
+            else:
+                os.replace(staging, directory)  # replaces an empty directory
+        except OSError as error:
+            raise write_error(directory, error) from None
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return directory
+
+
+def _replaceable(directory: Path, marker: str) -> bool:
+    """Whether ``directory`` is an existing result directory (to be replaced); refuse anything else but nothing."""
+    if not directory.exists() and not directory.is_symlink():
+        return False
+    if not directory.is_dir():
+        raise SpecError("cannot write: exists and is not a directory", source=str(directory))
+    if not any(directory.iterdir()):
+        return False
+    try:
+        summary = json.loads(read_bounded(directory / marker, MAX_RESULT_FILE_BYTES, "summary"))
+    except (SpecError, ValueError):
+        summary = None
+    if not (isinstance(summary, dict) and "popocp_version" in summary):
+        raise SpecError(f"cannot write: a directory that is not a popocp result (no {marker} of one) is in the "
+                        "way; choose another -o or remove it", source=str(directory))
+    return True
+
+
+def file_hashes(directory: Path) -> dict[str, str]:
+    """SHA-256 of every file in ``directory``, by name."""
+    return {path.name: hashlib.sha256(path.read_bytes()).hexdigest()
+            for path in sorted(directory.iterdir()) if path.is_file()}
 
 
 def write_error(path: Path, error: OSError) -> SpecError:

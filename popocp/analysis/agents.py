@@ -234,10 +234,10 @@ def simulate(
     clock = time.perf_counter()
     problem, controls = problem_and_controls(source, controls)
     check_arguments(problem, robots, seed, dt)
-    motion = _motion(problem, dt)
+    motion = robot_motion(problem, dt)
     edges = _bin_edges(problem, bins)
     rng = np.random.default_rng(seed)
-    state, positions = _initial(problem, robots, rng)
+    state, positions = initial_robots(problem, robots, rng)
     coordinates = list(positions.T)  # views: one array per axis
     alive = np.ones(robots, dtype=bool)
     fine = reduced_problem(problem, cells=problem.discretization.fine_shape)
@@ -246,7 +246,7 @@ def simulate(
     snapshots = []
     for k, u in enumerate(controls):
         rates = problem.model.switching_matrix(u)  # F_u(u) of eq. (2); rates[i, j] = rate(j → i)
-        _advance(state, coordinates, alive, rates, motion, problem, rng)
+        advance(state, coordinates, alive, rates, motion, problem, rng)
         if k + 1 in snapshot_index:
             snapshots.append(_snapshot((k + 1) * problem.interval, state, coordinates, alive, edges, fine,
                                        fine_states[k + 1], robots))
@@ -263,7 +263,7 @@ def simulate(
 
 
 @dataclass(frozen=True)
-class _Motion:
+class Motion:
     """How robots move between jumps: straight at constant speeds (exact), or by RK4 with step ``dt``."""
 
     speeds: tuple[np.ndarray, ...] | None = None  # per axis, the (N,) speeds of the states, when all are constant
@@ -274,6 +274,12 @@ class _Motion:
     def exact(self) -> bool:
         """Whether the moves are exact (every velocity is constant)."""
         return self.speeds is not None
+
+    def scaled(self, factors: Sequence[float]) -> Motion:
+        """The motion with state q's velocity multiplied by ``factors[q]`` (robots faster or slower than the model)."""
+        if self.speeds is not None:
+            return Motion(speeds=tuple(speed * np.asarray(factors, dtype=float) for speed in self.speeds))
+        return Motion(fields=tuple(_times(field, float(f)) for field, f in zip(self.fields, factors)), dt=self.dt)
 
     def move(self, start: list[np.ndarray], q: np.ndarray, duration: np.ndarray,
              domain: tuple[tuple[float, float], ...]) -> list[np.ndarray]:
@@ -312,12 +318,16 @@ def check_arguments(problem: Problem, robots: int, seed: int, dt: float | None) 
                          f"robot-steps); choose a larger dt or fewer robots")
 
 
-def _motion(problem: Problem, dt: float | None) -> _Motion:
+def robot_motion(problem: Problem, dt: float | None) -> Motion:
     """Exact moves when every velocity component is constant, else RK4 with the step ``dt`` (see check_arguments)."""
     if all(component.is_constant() for s in problem.states for component in s.velocity):
-        return _Motion(speeds=tuple(np.array([float(s.velocity[a]()) for s in problem.states])
+        return Motion(speeds=tuple(np.array([float(s.velocity[a]()) for s in problem.states])
                                     for a in range(problem.dimension)))
-    return _Motion(fields=tuple(_field(velocity) for velocity in problem.model.velocities), dt=float(dt))
+    return Motion(fields=tuple(_field(velocity) for velocity in problem.model.velocities), dt=float(dt))
+
+
+def _times(field: _Field, factor: float) -> _Field:
+    return lambda points: factor * field(points)
 
 
 def _field(velocity: tuple[Callable[..., np.ndarray], ...]) -> _Field:
@@ -338,7 +348,7 @@ def _bin_edges(problem: Problem, bins: int | Sequence[int] | None) -> tuple[np.n
     return tuple(np.linspace(low, high, int(n) + 1) for (low, high), n in zip(problem.domain, counts))
 
 
-def _initial(problem: Problem, robots: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def initial_robots(problem: Problem, robots: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """States ``(robots,)`` and positions ``(robots, D)`` drawn from the initial densities."""
     grid = problem.grid(SAMPLING_CELLS if problem.dimension == 1 else PLANE_SAMPLING_CELLS)
     masses = []
@@ -369,23 +379,51 @@ def _sampling_masses(grid: Grid | PlaneGrid, initial: Expression, density: Calla
     return np.clip(np.concatenate([strip.cell_averages(density) for strip in strips]), 0, None)
 
 
-def _advance(state: np.ndarray, coordinates: list[np.ndarray], alive: np.ndarray, rates: np.ndarray,
-             motion: _Motion, problem: Problem, rng: np.random.Generator) -> None:
-    """Move every living robot through one control interval with constant jump rates (in place)."""
-    n_states = rates.shape[0]
-    exit_rate = np.abs(np.diag(rates))  # λ_q (the diagonal is ≤ 0; abs also turns −0.0 into 0.0)
+def advance(state: np.ndarray, coordinates: list[np.ndarray], alive: np.ndarray, rates: np.ndarray,
+            motion: Motion, problem: Problem, rng: np.random.Generator, *, groups: np.ndarray | None = None,
+            speed: np.ndarray | None = None, duration: np.ndarray | None = None,
+            responsive: np.ndarray | None = None) -> None:
+    """Move the robots through one control interval with constant jump rates (in place), exactly.
+
+    Parameters
+    ----------
+    state, coordinates, alive
+        Every robot's state index, position (one array per axis) and whether it is on the domain.
+    rates
+        ``F_u(u)`` of eq. (2) for every robot, ``(N, N)`` with ``rates[i, j] = rate(j → i)``; or ``(G, N, N)``,
+        one matrix per group of robots, with ``groups``.
+    motion
+        How robots move between jumps (:func:`_motion`).
+    problem, rng
+        The problem (domain, ΔT) and the random generator.
+    groups
+        ``(robots,)``: the index into ``rates`` of every robot (robots that follow different broadcasts).
+    speed
+        ``(robots,)``: every robot's speed over its state's velocity. Moving at ``s v(p)`` for a time τ ends
+        where moving at ``v(p)`` for ``s τ`` does (the motion is autonomous), so the moves stay exact.
+    duration
+        ``(robots,)``: how long each robot runs within the interval (default ΔT; shorter for one that fails).
+    responsive
+        ``(robots,)``: the robots that move and jump at all (default: every living one; a failed robot halts).
+    """
+    if rates.ndim == 2:
+        rates, groups = rates[None], np.zeros(state.size, dtype=np.int64)
+    n_states = rates.shape[1]
+    exit_rate = np.abs(np.diagonal(rates, axis1=1, axis2=2))  # (G, N): λ_q (abs also turns −0.0 into 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        jump_cdf = np.cumsum(np.where(np.eye(n_states, dtype=bool), 0.0, rates) / np.where(exit_rate > 0, exit_rate, 1),
-                             axis=0)  # column q: CDF over targets
-    active = np.flatnonzero(alive)
-    remaining = np.full(active.size, problem.interval)
+        off_diagonal = np.where(np.eye(n_states, dtype=bool), 0.0, rates)
+        jump_cdf = np.cumsum(off_diagonal / np.where(exit_rate > 0, exit_rate, 1)[:, None, :],
+                             axis=1)  # [g, :, q]: CDF over targets
+    active = np.flatnonzero(alive if responsive is None else alive & responsive)
+    remaining = np.full(active.size, problem.interval) if duration is None else duration[active]
     while active.size:
-        q = state[active]
+        q, g = state[active], groups[active]
         with np.errstate(divide="ignore"):
-            waiting = rng.exponential(size=active.size) / exit_rate[q]
+            waiting = rng.exponential(size=active.size) / exit_rate[g, q]
         jumps = waiting < remaining
         sojourn = np.where(jumps, waiting, remaining)
-        moved = motion.move([c[active] for c in coordinates], q, sojourn, problem.domain)
+        moved = motion.move([c[active] for c in coordinates], q, sojourn if speed is None else sojourn * speed[active],
+                            problem.domain)
         for c, values in zip(coordinates, moved):
             c[active] = values
         inside = _inside(moved, problem.domain)
@@ -394,7 +432,7 @@ def _advance(state: np.ndarray, coordinates: list[np.ndarray], alive: np.ndarray
         movers = active[jumps]
         if movers.size:
             draw = rng.random(movers.size)
-            cdf = jump_cdf[:, state[movers]]  # (N, movers)
+            cdf = jump_cdf[groups[movers], :, state[movers]].T  # (N, movers)
             state[movers] = np.minimum(np.sum(draw[None, :] >= cdf, axis=0), n_states - 1)
         remaining = remaining[jumps] - sojourn[jumps]
         active = movers
@@ -440,7 +478,7 @@ def _rk4_sorted(y: np.ndarray, left: np.ndarray, velocity: _Field, dt: float,
     return y
 
 
-def _bin_index(coordinates: Sequence[np.ndarray], edges: tuple[np.ndarray, ...]) -> np.ndarray:
+def bin_index(coordinates: Sequence[np.ndarray], edges: tuple[np.ndarray, ...]) -> np.ndarray:
     """Flat (C-order) bin of every point; a point on the last edge of an axis is in the last bin."""
     index = np.zeros(np.shape(coordinates[0]), dtype=np.int64)
     for c, e in zip(coordinates, edges):
@@ -456,13 +494,13 @@ def _snapshot(t: float, state: np.ndarray, coordinates: list[np.ndarray], alive:
     shape = tuple(e.size - 1 for e in edges)
     bins = math.prod(shape)
     volume = functools.reduce(np.multiply.outer, [np.diff(e) for e in edges])  # bin lengths or areas, `shape`
-    labels = state[alive] * bins + _bin_index([c[alive] for c in coordinates], edges)
+    labels = state[alive] * bins + bin_index([c[alive] for c in coordinates], edges)
     counts = np.bincount(labels, minlength=n_states * bins).reshape(n_states, *shape)
     histogram = counts / (robots * volume)
     # PDE density averaged over each bin: the masses of the fine cells summed into the bins of their centres
     masses = fine_state.reshape(n_states, -1) * grid.cell_volume
     centres = [c.ravel() for c in np.meshgrid(*(axis.centers for axis in grid.axes), indexing="ij")]
-    which = _bin_index(centres, edges)
+    which = bin_index(centres, edges)
     density = np.array([np.bincount(which, weights=m, minlength=bins) for m in masses]).reshape(n_states, *shape)
     density = density / volume
     l1 = np.sum((np.abs(histogram - density) * volume).reshape(n_states, -1), axis=1)

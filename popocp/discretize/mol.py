@@ -123,13 +123,18 @@ class Discretization:
         return np.array([[float(max(np.max(np.abs(left)), np.max(np.abs(right)))) for left, right in
                           self.face_velocities(v)] for v in self.model.velocities])
 
-    def rk4_steps(self, interval: float, courant: float = DEFAULT_COURANT) -> int:
+    def rk4_steps(self, interval: float, courant: float = DEFAULT_COURANT,
+                  speed_scale: np.ndarray | None = None) -> int:
         """Number of RK4 steps per control interval for a given Courant-like number.
 
-        The stiffness estimate is ``max_i Σ_axes max|v_{i,a}| / Δ_a + max exit rate``.
+        The stiffness estimate is ``max_i s_i Σ_axes max|v_{i,a}| / Δ_a + max exit rate``, with ``s_i`` the
+        ``speed_scale`` of state i (1 by default).
         """
         spacing = np.array([axis.dx for axis in self.grid.axes])
-        stiffness = float(np.max(self.max_speeds @ (1.0 / spacing))) + self.model.max_exit_rate()
+        transport = self.max_speeds @ (1.0 / spacing)
+        if speed_scale is not None:
+            transport = transport * np.asarray(speed_scale, dtype=float)
+        stiffness = float(np.max(transport)) + self.model.max_exit_rate()
         return max(1, math.ceil(interval * stiffness / courant - 1e-12))
 
     def mass(self, rho: np.ndarray) -> np.ndarray:

@@ -111,10 +111,22 @@ class GeneratorFamily:
         return self.per_control.shape[0]
 
     @classmethod
-    def build(cls, discretization: Discretization, h: float) -> GeneratorFamily:
-        """From a discretisation's transport and its model's switching matrices (eq. (2))."""
-        transport = CSR.of(discretization.transport)
-        transpose = CSR.of(discretization.transport.T)
+    def build(cls, discretization: Discretization, h: float,
+              speed_scale: np.ndarray | None = None) -> GeneratorFamily:
+        """From a discretisation's transport and its model's switching matrices (eq. (2)).
+
+        ``speed_scale`` ``(N,)`` multiplies every state's velocity. The upwind fluxes are linear in the
+        velocity and take their side from its sign only, so the transport of state i scales by ``s_i > 0``
+        exactly: ``T(s) = (diag(s) ⊗ I) T``.
+        """
+        matrix = discretization.transport
+        if speed_scale is not None:
+            import scipy.sparse as sp
+
+            rows = np.repeat(np.asarray(speed_scale, dtype=float), discretization.grid.size)
+            matrix = sp.diags(rows) @ matrix
+        transport = CSR.of(matrix)
+        transpose = CSR.of(matrix.T)
         return cls(transport, transpose, tuple(transport.scaled(h / j) for j in HORNER),
                    tuple(transpose.scaled(h / j) for j in HORNER), discretization.model, h)
 

@@ -35,7 +35,7 @@ adjoint sweep.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
@@ -61,6 +61,11 @@ class ReducedProblem:
         The objective on the same grid (terminal terms and control cost).
     steps
         RK4 steps per control interval.
+    initial
+        ``ρ_0`` (N*M,); default: the cell averages of the model's initial densities. A closed loop
+        re-plans the rest of the horizon from an observed density.
+    speed_scale
+        ``(N,)`` factors on the states' velocities (a model with estimated speeds); default: the model's.
     """
 
     discretization: Discretization
@@ -68,6 +73,8 @@ class ReducedProblem:
     horizon: float
     objective: DiscreteObjective
     steps: int
+    initial: np.ndarray | None = field(default=None, compare=False)
+    speed_scale: tuple[float, ...] | None = None
 
     @property
     def interval(self) -> float:
@@ -82,7 +89,7 @@ class ReducedProblem:
     @cached_property
     def operators(self) -> GeneratorFamily:
         """The generator ``A(u)`` of the RK4 step ``h``."""
-        return GeneratorFamily.build(self.discretization, self.h)
+        return GeneratorFamily.build(self.discretization, self.h, self.speed_scale)
 
     def at(self, controls: np.ndarray) -> Point:
         """The problem at one control: its sweeps run once, when first needed."""
@@ -92,7 +99,7 @@ class ReducedProblem:
     def forward(self, controls: np.ndarray, substeps: bool = False) -> np.ndarray:
         """States at the interval boundaries ``(K + 1, N*M)``, or at every RK4 step ``(K*n + 1, N*M)``."""
         controls = self._check(controls)
-        rho = self.discretization.initial_state
+        rho = self.discretization.initial_state if self.initial is None else self.initial
         out = np.empty((self.intervals * (self.steps if substeps else 1) + 1, rho.size))
         out[0] = rho
         row = 1

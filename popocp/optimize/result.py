@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import shutil
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,8 +14,7 @@ import yaml
 
 from popocp._version import __version__
 from popocp.errors import SpecError, quote
-from popocp.io import (read_bounded, read_controls_csv, write_atomic, write_controls_csv, write_error, write_json,
-                       write_npz)
+from popocp.io import (file_hashes, read_bounded, read_controls_csv, write_atomic, write_controls_csv, write_directory, write_json, write_npz)
 from popocp.spec.limits import MAX_RESULT_FILE_BYTES
 from popocp.spec.problem import Problem, load
 from popocp.spec.validation import failure, validate
@@ -207,32 +203,11 @@ class Result:
         SpecError
             If ``directory`` is a file or a directory that is not a result, or cannot be written.
         """
-        directory = Path(directory)
-        replace = _replaceable(directory)
-        try:
-            directory.parent.mkdir(parents=True, exist_ok=True)
-            staging = Path(tempfile.mkdtemp(dir=directory.parent, prefix=f".{directory.name}.", suffix=".tmp"))
-        except OSError as error:
-            raise write_error(directory, error) from None
-        try:
+        def write(staging: Path) -> None:
             self._write_files(staging, figures)
-            write_json(staging / "summary.json", {**self.summary(), "files": _hashes(staging)})
-            umask = os.umask(0)
-            os.umask(umask)
-            try:
-                os.chmod(staging, 0o777 & ~umask)  # mkdtemp creates 0700; give the directory the usual mode
-                if replace:
-                    old = Path(tempfile.mkdtemp(dir=directory.parent, prefix=f".{directory.name}.", suffix=".old"))
-                    os.replace(directory, old)
-                    os.replace(staging, directory)
-                    shutil.rmtree(old)
-                else:
-                    os.replace(staging, directory)  # replaces an empty directory
-            except OSError as error:
-                raise write_error(directory, error) from None
-        finally:
-            shutil.rmtree(staging, ignore_errors=True)
-        return directory
+            write_json(staging / "summary.json", {**self.summary(), "files": file_hashes(staging)})
+
+        return write_directory(Path(directory), "summary.json", write)
 
     def _write_files(self, directory: Path, figures: bool) -> None:
         """Every file of the result directory but ``summary.json``."""
@@ -385,30 +360,6 @@ SUMMARY_SCHEMA: dict[str, Any] = {
                   "additionalProperties": {"type": "string", "pattern": "^[0-9a-f]{64}$"}},
     },
 }
-
-
-def _replaceable(directory: Path) -> bool:
-    """Whether ``directory`` is an existing result directory (to be replaced); refuse anything else but nothing."""
-    if not directory.exists() and not directory.is_symlink():
-        return False
-    if not directory.is_dir():
-        raise SpecError("cannot write: exists and is not a directory", source=str(directory))
-    if not any(directory.iterdir()):
-        return False
-    try:
-        summary = json.loads(read_bounded(directory / "summary.json", MAX_RESULT_FILE_BYTES, "summary"))
-    except (SpecError, ValueError):
-        summary = None
-    if not (isinstance(summary, dict) and "popocp_version" in summary):
-        raise SpecError("cannot write: a directory that is not a popocp result (no summary.json of one) is in the "
-                        "way; choose another -o or remove it", source=str(directory))
-    return True
-
-
-def _hashes(directory: Path) -> dict[str, str]:
-    """SHA-256 of every file in ``directory``, by name."""
-    return {path.name: hashlib.sha256(path.read_bytes()).hexdigest()
-            for path in sorted(directory.iterdir()) if path.is_file()}
 
 
 def _read_summary(path: Path) -> dict[str, Any]:

@@ -184,7 +184,8 @@ class MultistartSettings:
 class Problem:
     """A validated problem: the model, the objective, the discretisation, the method and the solver settings.
 
-    Build it with :func:`popocp.load` or :func:`build_problem`.
+    Build it with :func:`popocp.load` or :func:`build_problem`. ``closed_loop`` holds the spec's
+    ``closed_loop`` section as written (the defaults of :func:`popocp.closed_loop`).
     """
 
     name: str
@@ -200,6 +201,7 @@ class Problem:
     transcription: TranscriptionSettings
     solver: SolverSettings
     multistart: MultistartSettings
+    closed_loop: Mapping[str, Any]
     initial_guess: np.ndarray | None = field(compare=False)
     source: str = "<spec>"
     data: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
@@ -540,6 +542,7 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[tuple, int] 
                                             transcription["presolve"]),
         solver=SolverSettings(solver_name, {**solver.get("ipopt", {}), **solver.get("options", {})},
                               dict(solver["ncg"])),
+        closed_loop=dict(merged.get("closed_loop", {})),
         multistart=MultistartSettings(random_starts, tuple(int(s) for s in shifts), int(merged["multistart"]["seed"])),
         initial_guess=guess,
         source=source,
