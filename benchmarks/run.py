@@ -156,6 +156,13 @@ def fatrop_cases(grids: list[int], spec_guess_cells: int) -> list[dict]:
     return rows
 
 
+def closed_loop_cases(robots: int, replicas: int) -> list[dict]:
+    """A full closed-loop study row (issue: under a minute; re-plans median ≤ 0.3 s, p95 ≤ 0.5 s on 128 cells)."""
+    job = {"kind": "closed_loop", "spec": SPEC, "settings": [], "robots": robots, "replicas": replicas,
+           "replan_every": 5, "disturbances": ["speed_factor=0.8"]}
+    return [{"case": f"closed loop, speed_factor 0.8, {robots:,} robots × {replicas} replicas, M = 5", **run_job(job)}]
+
+
 def profile_cases(cells: list[int]) -> list[dict]:
     """Breakdown of one direct solve (NCG presolve, then Ipopt) by where the time goes."""
     return [{"case": "profile, direct", "cells": m,
@@ -218,6 +225,15 @@ def targets(rows: list[dict], reference: float | None) -> list[str]:
     if multistart and "wall_s" in multistart:
         out.append(f"  The README's command runs the spec's three starts: {multistart['wall_s']:.2f} s end-to-end "
                    f"(solve {multistart['solve_s']:.2f} s).")
+    loops = [r for r in rows if r["case"].startswith("closed loop") and "replan_time_s" in r]
+    for r in loops:
+        times = r["replan_time_s"]
+        ok = times["median"] <= 0.3 and times["p95"] <= 0.5
+        out.append(f"- Closed loop, re-plans on 128 cells median ≤ 0.3 s and p95 ≤ 0.5 s: median {times['median']:.3f} s, "
+                   f"p95 {times['p95']:.3f} s over {r['replans']} re-plans: **{'met' if ok else 'missed'}**; the "
+                   f"study row ({r['case'].split(', ', 2)[2]}) in under a minute: {r['solve_s']:.1f} s (wall "
+                   f"{r['wall_s']:.1f} s): **{'met' if r['wall_s'] < 60 else 'missed'}**; loss recovered "
+                   f"{100 * r['recovered']:.1f}% (J {r['J_open']:.4f} → {r['J_closed']:.4f}).")
     profiles = [r for r in rows if r["case"] == "profile, direct" and "ipopt_s" in r]
     profile = next((r for r in profiles if direct and r["cells"] == direct.get("cells")), profiles[0] if profiles else None)
     if profile:
@@ -378,7 +394,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="one repeat, small grids (checks the script)")
     parser.add_argument("--report", action="store_true", help="only rewrite RESULTS.md from results.json")
-    parser.add_argument("--cases", default="profile,Monte Carlo,paper,scaling,options,peer,fatrop,plane",
+    parser.add_argument("--cases", default="profile,Monte Carlo,paper,scaling,options,peer,fatrop,closed loop,plane",
                         help="comma-separated case groups (default: all)")
     args = parser.parse_args()
     if args.report:
@@ -400,6 +416,7 @@ def main() -> None:
                        ("options", lambda: option_cases(50 if args.quick else 100, 20 if args.quick else 30)),
                        ("peer", lambda: peer_cases([20] if args.quick else [30, 50, 100], 20 if args.quick else 50)),
                        ("fatrop", lambda: fatrop_cases([20] if args.quick else [30, 50], 20 if args.quick else 30)),
+                       ("closed loop", lambda: closed_loop_cases(10**4 if args.quick else 10**5, 2 if args.quick else 4)),
                        ("plane", lambda: plane_cases([8, 16] if args.quick else [16, 24, 32, 48, 64],
                                                      [8] if args.quick else [8, 16, 24, 32, 48, 64, 96]))):
         if name in cases:

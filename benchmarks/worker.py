@@ -31,6 +31,15 @@ def main() -> None:
         out.update({key: summary[key] for key in ("robots", "J_mc", "ci95", "ci99", "J_fine", "J_fine_in_ci99",
                                                   "lost_robots")})
         out["J_eps"] = result.J_eps
+    elif job["kind"] == "closed_loop":
+        clock = time.perf_counter()
+        study = popocp.closed_loop(problem, robots=job["robots"], replicas=job["replicas"], seed=1,
+                                   replan_every=job["replan_every"], disturbances=job["disturbances"])
+        out["solve_s"] = time.perf_counter() - clock  # the whole study, first plan included
+        summary = study.summary()
+        out.update({"replan_time_s": summary["replan_time_s"], "replans": summary["replans"],
+                    "J_open": summary["open_loop"]["J_mean"], "J_closed": summary["closed_loop"]["J_mean"],
+                    "recovered": summary["closed_loop"]["recovered_share"]})
     elif job["kind"] == "rockit":
         from rockit_peer import solve_with_rockit
 

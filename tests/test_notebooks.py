@@ -25,6 +25,7 @@ EXPECTED = [
     "05_grid_convergence.ipynb",
     "06_write_your_own_problem.ipynb",
     "07_a_population_in_the_plane.ipynb",
+    "08_closed_loop.ipynb",
 ]
 
 def public_api_violations(source: str) -> list[str]:
