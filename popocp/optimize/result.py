@@ -183,25 +183,12 @@ class Result:
         }
 
     def save(self, directory: str | Path, figures: bool = True) -> Path:
-        """Write the result directory: all of its files appear at once, or none.
+        """Write the result directory: all of its files appear at once, or none (:func:`popocp.io.write_directory`).
 
-        The files (``summary.json``, ``controls.csv``, ``density.npz``,
-        ``spec.yaml``, ``cost_history.csv`` for the indirect method, and the
-        PNG figures) are written into a temporary sibling directory, which is
-        then renamed to ``directory``. An existing result directory there is
-        replaced (with everything in it); any other non-empty directory is
-        left alone. ``summary.json`` records the SHA-256 of every other file
-        under ``files``, which :meth:`load` checks.
-
-        Returns
-        -------
-        pathlib.Path
-            ``directory``.
-
-        Raises
-        ------
-        SpecError
-            If ``directory`` is a file or a directory that is not a result, or cannot be written.
+        The files are ``summary.json``, ``controls.csv``, ``density.npz``, ``spec.yaml``, ``cost_history.csv``
+        for the indirect method, and the PNG figures. An existing result directory is replaced; any other
+        non-empty directory is refused (a :class:`SpecError`). ``summary.json`` records the SHA-256 of every
+        other file under ``files``, which :meth:`load` checks. Returns ``directory``.
         """
         def write(staging: Path) -> None:
             self._write_files(staging, figures)
