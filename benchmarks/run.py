@@ -225,15 +225,6 @@ def targets(rows: list[dict], reference: float | None) -> list[str]:
     if multistart and "wall_s" in multistart:
         out.append(f"  The README's command runs the spec's three starts: {multistart['wall_s']:.2f} s end-to-end "
                    f"(solve {multistart['solve_s']:.2f} s).")
-    loops = [r for r in rows if r["case"].startswith("closed loop") and "replan_time_s" in r]
-    for r in loops:
-        times = r["replan_time_s"]
-        ok = times["median"] <= 0.3 and times["p95"] <= 0.5
-        out.append(f"- Closed loop, re-plans on 128 cells median ≤ 0.3 s and p95 ≤ 0.5 s: median {times['median']:.3f} s, "
-                   f"p95 {times['p95']:.3f} s over {r['replans']} re-plans: **{'met' if ok else 'missed'}**; the "
-                   f"study row ({r['case'].split(', ', 2)[2]}) in under a minute: {r['solve_s']:.1f} s (wall "
-                   f"{r['wall_s']:.1f} s): **{'met' if r['wall_s'] < 60 else 'missed'}**; loss recovered "
-                   f"{100 * r['recovered']:.1f}% (J {r['J_open']:.4f} → {r['J_closed']:.4f}).")
     profiles = [r for r in rows if r["case"] == "profile, direct" and "ipopt_s" in r]
     profile = next((r for r in profiles if direct and r["cells"] == direct.get("cells")), profiles[0] if profiles else None)
     if profile:
@@ -250,6 +241,15 @@ def targets(rows: list[dict], reference: float | None) -> list[str]:
                    f"(**{'met' if indirect['solve_s'] <= 1 else 'missed'}** for the solve); end-to-end "
                    f"{indirect['wall_s']:.2f} s (**{'met' if indirect['wall_s'] <= 1 else 'missed'}** end-to-end: "
                    f"start-up, imports, J_fine on the 16× grid and the figures).")
+    loops = [r for r in rows if r["case"].startswith("closed loop") and "replan_time_s" in r]
+    for r in loops:
+        times = r["replan_time_s"]
+        ok = times["median"] <= 0.3 and times["p95"] <= 0.5
+        out.append(f"- Closed loop, re-plans on 128 cells median ≤ 0.3 s and p95 ≤ 0.5 s: median {times['median']:.3f} s, "
+                   f"p95 {times['p95']:.3f} s over {r['replans']} re-plans: **{'met' if ok else 'missed'}**; the "
+                   f"study row ({r['case'].split(', ', 2)[2]}) in under a minute: {r['solve_s']:.1f} s (wall "
+                   f"{r['wall_s']:.1f} s): **{'met' if r['wall_s'] < 60 else 'missed'}**; loss recovered "
+                   f"{100 * r['recovered']:.1f}% (J {r['J_open']:.4f} → {r['J_closed']:.4f}).")
     peers = [r for r in rows if r["case"].startswith("peer")]
     if peers:
         largest = max(r["cells"] for r in peers)
