@@ -144,6 +144,7 @@ def test_disturbance_parsing_and_its_errors():
     (["--robots", "0"], "robots"),
     (["--replicas", "0"], "replicas"),
     (["--seed", "-1"], "seed"),
+    (["--robots", "10000000", "--replicas", "11"], "robots × replicas"),
 ])
 def test_bad_input_exits_2(tmp_path, capsys, arguments, message):
     assert main(["closed-loop", str(PAPER_SPEC), *arguments, "-o", str(tmp_path / "x")]) == 2

@@ -50,7 +50,7 @@ from popocp.optimize.indirect import NCGOptions, projected_ncg
 from popocp.optimize.reduced import ReducedProblem
 from popocp.optimize.result import SNAPSHOT_FRACTIONS, Result
 from popocp.optimize.solve import evaluate, solve
-from popocp.spec.limits import MAX_ROBOTS
+from popocp.spec.limits import MAX_ROBOT_REPLICAS, MAX_ROBOTS
 from popocp.spec.problem import Problem
 
 if TYPE_CHECKING:
@@ -494,7 +494,9 @@ def check_settings(problem: Problem, robots: int, replicas: int, replan_every: i
               ("replan_every", 1 <= replan_every <= problem.intervals, f"from 1 to the {problem.intervals} intervals",
                replan_every),
               ("seed", seed >= 0, ">= 0", seed), ("observe", observe in ("full", "positions"), "full or positions",
-                                                  observe)]
+                                                  observe),
+              ("replicas", robots * replicas <= MAX_ROBOT_REPLICAS,
+               f"at most {MAX_ROBOT_REPLICAS:.0e} robots × replicas in all", f"{robots:,} × {replicas:,}")]
     for name, ok, allowed, value in checks:
         if not ok:
             raise SpecError(f"must be {allowed} (got {value!r})", source="closed loop", path=name)

@@ -168,8 +168,6 @@ class DiscreteObjective:
 
     def terminal_value(self, rho: np.ndarray) -> float:
         """J of eq. (3) at the final state ``ρ_K``."""
-        if len(self.terminal) == 1:
-            return self.terminal[0].value(rho)
         return sum(t.value(rho) for t in self.terminal)
 
     @property
@@ -179,8 +177,6 @@ class DiscreteObjective:
 
     def terminal_gradient(self, rho: np.ndarray | None) -> np.ndarray:
         """``∂J/∂ρ_K``: the seed ``p_K`` of the discrete adjoint (``rho`` may be None if the terms are linear)."""
-        if len(self.terminal) == 1:
-            return self.terminal[0].gradient(rho)
         return sum(t.gradient(rho) for t in self.terminal)
 
     def terminal_curvature(self, rho: np.ndarray, directions: np.ndarray) -> np.ndarray | None:

@@ -59,6 +59,10 @@ MAX_ROBOT_STEPS = 10_000_000_000
 """Most robot-steps of ``popocp simulate`` with position-dependent velocities: robots × K·⌈ΔT/dt⌉, where
 K·⌈ΔT/dt⌉ is also at most :data:`MAX_RK4_STEPS`."""
 
+MAX_ROBOT_REPLICAS = 100_000_000
+"""Most robots × replicas of one closed-loop study (``popocp closed-loop --robots N --replicas R``): each
+robot of each replica is simulated once per policy, so 10⁸ is minutes to hours, never days."""
+
 MAX_COORDINATE = 1e9
 """Largest |end| of ``domain.x`` and ``domain.y``."""
 
