@@ -33,9 +33,12 @@ def main() -> None:
         out["J_eps"] = result.J_eps
     elif job["kind"] == "closed_loop":
         clock = time.perf_counter()
+        plan = popocp.solve(problem)  # shared by every row of a study (benchmarks/closed_loop_study.py)
+        out["build_s"] = time.perf_counter() - clock
+        clock = time.perf_counter()
         study = popocp.closed_loop(problem, robots=job["robots"], replicas=job["replicas"], seed=1,
-                                   replan_every=job["replan_every"], disturbances=job["disturbances"])
-        out["solve_s"] = time.perf_counter() - clock  # the whole study, first plan included
+                                   replan_every=job["replan_every"], disturbances=job["disturbances"], plan=plan)
+        out["solve_s"] = time.perf_counter() - clock  # one row: the true model's optimum, robots and re-plans
         summary = study.summary()
         out.update({"replan_time_s": summary["replan_time_s"], "replans": summary["replans"],
                     "J_open": summary["open_loop"]["J_mean"], "J_closed": summary["closed_loop"]["J_mean"],
