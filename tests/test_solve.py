@@ -195,3 +195,20 @@ def test_an_ipopt_opt_file_in_the_current_directory_is_not_read(tmp_path, monkey
     result = popocp.solve(problem)
     assert result.success and result.iterations > 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ipopt.opt"]
+
+
+def test_the_ncg_presolve_stops_at_its_limit_and_ipopt_reaches_the_same_optimum():
+    """transcription.presolve_max_iter caps the ncg presolve only; from the shorter presolve Ipopt ends where the
+    uncapped run ends (ε = 1e-2 on a small grid, where the NCG creeps on)."""
+    settings = ["discretization.cells=32", "intervals=20", "multistart.shifts=[]", "epsilon=1e-2"]
+    capped = popocp.solve(popocp.load(PAPER_SPEC, [*settings, "transcription.presolve_max_iter=5"]))
+    free = popocp.solve(popocp.load(PAPER_SPEC, [*settings, "transcription.presolve_max_iter=100000"]))
+    capped_presolve, free_presolve = capped.starts[0].solution.presolve, free.starts[0].solution.presolve
+    assert capped_presolve.iterations == 5 and capped_presolve.status == "maximum iterations reached"
+    assert free_presolve.iterations > 5 and free_presolve.success
+    assert capped.success and free.success
+    assert capped.J_eps == pytest.approx(free.J_eps, rel=1e-9)  # Ipopt's tol is 1e-10
+    warm = popocp.solve(
+        popocp.load(PAPER_SPEC, [*settings, "transcription.presolve=ncg-warm", "transcription.presolve_max_iter=5"])
+    )
+    assert warm.starts[0].solution.presolve.iterations == free_presolve.iterations  # ncg-warm: not capped

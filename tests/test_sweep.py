@@ -219,11 +219,25 @@ def test_on_an_existing_scheduler_the_numbers_equal_the_serial_run(capsys, tmp_p
     arguments = ("--vary", "epsilon=1e-3,1e-2", "--vary", "parameters.k1=0.4,0.5", "--robots", 3000, "--seed", 7)
     code, out, _ = sweep_cli(capsys, *arguments, "--scheduler", cluster.scheduler_address, "-o", tmp_path / "remote")
     assert code == 0 and f"scheduler {cluster.scheduler_address}" in out
+    assert "MALLOC_TRIM_THRESHOLD_=65536" in out  # this cluster has Dask's defaults: the user is told
     code, _, _ = sweep_cli(capsys, *arguments, "--workers", 1, "-o", tmp_path / "serial")
     assert code == 0
     remote, serial = rows(tmp_path / "remote"), rows(tmp_path / "serial")
     assert [numbers(r) for r in remote] == [numbers(r) for r in serial]
     assert len({r["J_mc"] for r in serial}) == 4  # each case its own robots: a seed keyed by the case
+
+
+def test_a_local_cluster_runs_its_workers_without_dask_malloc_trimming_and_profiler():
+    """Dask's MALLOC_TRIM_THRESHOLD_=65536 made a solve 2.3x slower; the local cluster's workers start without it."""
+    import dask
+
+    from popocp.studies.executor import Executor
+
+    with Executor(workers=2) as executor:
+        found = dict(executor.map(os.getenv, ["MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS"]))
+        profiling = [value for _, value in executor.map(dask.config.get, ["distributed.worker.profile.enabled"] * 2)]
+    assert found == {0: os.environ.get("MALLOC_TRIM_THRESHOLD_"), 1: "1"}
+    assert profiling == [False, False]
 
 
 def test_killing_a_worker_mid_sweep_loses_no_finished_case(tmp_path, cluster):

@@ -233,7 +233,8 @@ class ControlCostL2:
 
     def gradient(self, controls: np.ndarray, interval: float) -> np.ndarray:
         """``∂/∂u_{k,c}`` of the value: ``2 ε ΔT u``."""
-        return 2 * self.epsilon * interval * controls
+        gradient: np.ndarray = 2 * self.epsilon * interval * controls
+        return gradient
 
     def hessian_diagonal(self, interval: float) -> float:
         """The Hessian is ``2 ε ΔT I``; its diagonal value."""
@@ -241,7 +242,8 @@ class ControlCostL2:
 
     def rate(self, controls: np.ndarray) -> np.ndarray:
         """``∂/∂u (ε u²) = 2 ε u``: the cost's share of the regularised switching function of eq. (16)."""
-        return 2 * self.epsilon * controls
+        rate: np.ndarray = 2 * self.epsilon * controls
+        return rate
 
     def casadi(self, controls: Any, interval: float) -> Any:
         """The value for a CasADi symbol ``controls``."""
@@ -384,7 +386,8 @@ class DiscreteObjective:
 
     def running_integrand(self, states: np.ndarray, horizon: float) -> np.ndarray:
         """``(1/T) Σ_terms φ(ρ)`` at every row of ``states``: the running terms' share of the Hamiltonian."""
-        return np.array([sum(t.value(rho) for t in self.running) for rho in states]) / horizon
+        integrand: np.ndarray = np.array([sum(t.value(rho) for t in self.running) for rho in states]) / horizon
+        return integrand
 
     @staticmethod
     def time_weight(k: int, intervals: int) -> float:
@@ -393,7 +396,10 @@ class DiscreteObjective:
 
     def running_gradient(self, k: int, intervals: int, rho: np.ndarray) -> np.ndarray:
         """``c_k Σ_terms ∇φ(ρ_k)``: the source of the discrete adjoint at boundary k."""
-        return self.time_weight(k, intervals) * cast("np.ndarray", sum(t.gradient(rho) for t in self.running))
+        gradient: np.ndarray = self.time_weight(k, intervals) * cast(
+            "np.ndarray", sum(t.gradient(rho) for t in self.running)
+        )
+        return gradient
 
     def running_curvature(self, k: int, intervals: int, rho: np.ndarray, directions: np.ndarray) -> np.ndarray | None:
         """``c_k Σ_terms ∇²φ(ρ_k) @ directions``; None where every running term is linear."""

@@ -30,6 +30,9 @@ from popocp.spec.limits import MAX_RESULT_FILE_BYTES
 from popocp.spec.problem import Problem, load
 from popocp.spec.validation import failure, validate
 
+#: libyaml's emitter where PyYAML has it (4x faster, the same text for popocp's specs), else the Python one.
+SPEC_DUMPER: type[yaml.SafeDumper] = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+
 #: Snapshot times as fractions of T: 0.6, 1.2, 1.8, 2.4 and 3 h for the paper (Figs. 4-5).
 SNAPSHOT_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
 
@@ -240,7 +243,7 @@ class Result:
         write_atomic(
             directory / "spec.yaml",
             f"# effective spec of this result (from {Path(self.problem.source).name})\n"
-            + yaml.safe_dump(spec, sort_keys=False, allow_unicode=True),
+            + yaml.dump(spec, Dumper=SPEC_DUMPER, sort_keys=False, allow_unicode=True),
         )
         write_controls_csv(directory / "controls.csv", self.problem.control_names, self.problem.horizon, self.controls)
         arrays = {

@@ -555,9 +555,11 @@ def _solver(
 
     warm = presolve == "ncg-warm"
     options = {**WARM_START_IPOPT, **user} if warm else user
+    limit = problem.transcription.presolve_max_iter
+    basin = ncg if warm else dataclasses.replace(ncg, max_iter=min(ncg.max_iter, limit))
 
     def presolved(reduced: ReducedProblem, start: np.ndarray) -> Solution:
-        guess = _timed(projected_ncg, reduced, start, ncg, progress)
+        guess = _timed(projected_ncg, reduced, start, basin, progress)
         return dataclasses.replace(_timed(chosen.solve, reduced, guess.controls, nlp, options, verbose), presolve=guess)
 
     return presolved, f"{chosen.name} ({'warm-started from the NCG presolve' if warm else 'NCG presolve'})"

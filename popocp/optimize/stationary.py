@@ -191,7 +191,7 @@ class StationaryProblem:
     def curvature(self, rho: np.ndarray, directions: np.ndarray) -> np.ndarray | None:
         """``∇²Φ(ρ) @ directions``; None where every term is linear."""
         parts = [c for t in self.terms if (c := t.curvature(rho, directions)) is not None]
-        return sum(parts) if parts else None
+        return cast("np.ndarray", sum(parts)) if parts else None
 
     def generator(self, controls: np.ndarray) -> sp.csr_matrix:
         """``M(u)`` (N*M, N*M) for a constant control ``u`` (C,)."""

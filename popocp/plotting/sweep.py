@@ -73,10 +73,8 @@ def plot_sweep(sweep: Sweep) -> Figure:
     top.legend(fontsize="small")
     top.set_title(f"{sweep.cases[0].problem.name}: {len(rows)} cases{note}", fontsize="medium")
     for ax, name in zip(axes[1:], names):
-        for xi, row, good in zip(x, rows, ok):
-            times = row.get(f"switches.{name}") or []
-            if good:
-                ax.plot([xi] * len(times), times, "o", color="C1", ms=4)
+        points = [(xi, t) for xi, row, good in zip(x, rows, ok) if good for t in row.get(f"switches.{name}") or []]
+        ax.plot([p[0] for p in points], [p[1] for p in points], "o", color="C1", ms=4)
         ax.set_ylabel(f"{name}\nswitches [h]")
     _axis(axes[-1], variation, x, labels)
     return figure
@@ -125,10 +123,15 @@ def _positions(values: tuple[Any, ...]) -> tuple[np.ndarray, list[str] | None]:
 
 
 def _axis(ax: Axes, variation: Any, x: np.ndarray, labels: list[str] | None) -> None:
+    """Ticks of the varied key; a log axis over many decades has no minor ticks (they took 60% of the drawing)."""
+    from matplotlib.ticker import NullLocator
+
     if labels is not None:
         ax.set_xticks(x, labels, rotation=30, ha="right")
     elif variation.log or (np.all(x > 0) and x.max() > 100 * x.min()):
         ax.set_xscale("log")
+        if x.max() > 1e3 * x.min():
+            ax.xaxis.set_minor_locator(NullLocator())
     ax.set_xlabel(variation.key)
 
 

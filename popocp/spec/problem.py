@@ -70,7 +70,7 @@ DEFAULTS: dict[str, Any] = {
     "intervals": 100,
     "epsilon": 0.0,
     "discretization": {"cells": 100, "scheme": "upwind5"},
-    "transcription": {"method": "reduced", "steps_per_interval": "auto", "presolve": "ncg"},
+    "transcription": {"method": "reduced", "steps_per_interval": "auto", "presolve": "ncg", "presolve_max_iter": 100},
     "multistart": {"random": 0, "shifts": [], "seed": 0},
     "solver": {"name": "ipopt", "ipopt": {}, "options": {}, "ncg": {}},
 }
@@ -185,11 +185,17 @@ class TranscriptionSettings:
         RK4 steps per control interval; None: from the Courant estimate.
     presolve
         ``ncg``, ``ncg-warm`` or ``none``: whether each start is first improved by the indirect method.
+    presolve_max_iter
+        Iteration limit of the ``ncg`` presolve (default 100), below ``solver.ncg.max_iter``. The presolve only
+        finds a basin for the NLP solver, which converges fast from there: near a singular arc the NCG can creep
+        on for hundreds of iterations (671 on the paper's problem with ε = 1e-2, 20 s) for no change of the
+        optimum. ``ncg-warm`` runs the NCG to its own stopping rules, since Ipopt then only polishes its optimum.
     """
 
     method: str
     steps_per_interval: int | None
     presolve: str
+    presolve_max_iter: int
 
 
 @dataclass(frozen=True)
@@ -829,7 +835,10 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[Path_, int] 
         objective=objective,
         discretization=DiscretizationSettings(shape, disc["scheme"], fine_factor),
         transcription=TranscriptionSettings(
-            transcription["method"], None if steps == "auto" else steps, transcription["presolve"]
+            transcription["method"],
+            None if steps == "auto" else steps,
+            transcription["presolve"],
+            transcription["presolve_max_iter"],
         ),
         solver=SolverSettings(
             solver_name, {**solver.get("ipopt", {}), **solver.get("options", {})}, dict(solver["ncg"])

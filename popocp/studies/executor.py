@@ -9,9 +9,20 @@ lists of independent tasks, and an :class:`Executor` runs them:
 - ``scheduler="tcp://host:8786"``: on an existing Dask cluster (started by ``dask scheduler`` /
   ``dask worker``, or by ``dask-jobqueue`` on Slurm or PBS), whose dashboard link is announced.
 
-A local cluster's workers run without Dask's statistical profiler (``distributed.worker.profile.enabled``):
-sampling every Python stack each 10 ms slowed popocp's solves on a worker by 1.5-2x. Start remote workers with
-``DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False`` for the same speed.
+Some of Dask's defaults slow popocp's solves, and a local cluster runs without them
+(:data:`LOCAL_WORKER_CONFIG`):
+
+- ``MALLOC_TRIM_THRESHOLD_=65536`` (``distributed.nanny.pre-spawn-environ``) makes glibc return freed memory to
+  the system at once: every array of more than 64 KiB is then mapped and unmapped afresh, and a solve of the
+  paper's problem took 2.3x as long (1.18 million page faults instead of 2,300; measured here);
+- the statistical profiler (``distributed.worker.profile.enabled``) samples every Python stack each 10 ms, which
+  took the GIL often enough to make a solve 1.5-2x slower;
+- the event loops' 20 ms tick, the 0.5 s system monitor and the 0.1 s memory monitor wake every worker and the
+  scheduler often; on two cores their CPU time is taken from the solves, so they tick once a second here.
+
+Start remote workers without ``MALLOC_TRIM_THRESHOLD_`` and without the profiler, for example with
+``distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_: null`` and ``distributed.worker.profile.enabled:
+false`` in their Dask configuration; :class:`Executor` announces when a cluster's workers have the variable set.
 
 Ipopt's linear solver MUMPS is not thread-safe, so a worker runs one task at a time: a local cluster has one
 thread per process, and the tasks are plain functions of plain data (a spec as a dict, controls as arrays). The
@@ -40,6 +51,16 @@ INSTALL_HINT = "pip install 'popocp[dask]' (or: pip install 'dask[distributed]')
 
 #: Most worker processes of a local cluster.
 MAX_WORKERS = 256
+
+#: Dask settings of a local cluster (module docstring). None unsets the variable that Dask's nanny would set
+#: before it starts a worker, so that glibc trims memory by its own rules.
+LOCAL_WORKER_CONFIG: dict[str, Any] = {
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "1s",
+    "distributed.worker.memory.monitor-interval": "1s",
+}
 
 
 @dataclass(frozen=True)
@@ -153,9 +174,7 @@ class Executor:
         import dask
         from distributed import Client, LocalCluster
 
-        # The workers' statistical profiler samples every thread's Python stack every 10 ms; on popocp's
-        # Python-driven numerics that took the GIL often enough to make a solve 1.5-2x slower on a worker.
-        self._config = dask.config.set({"distributed.worker.profile.enabled": False})
+        self._config = dask.config.set(LOCAL_WORKER_CONFIG)
         self._config.__enter__()
 
         try:
@@ -181,6 +200,12 @@ class Executor:
             where = f"scheduler {self.scheduler}" if self.scheduler else f"{self.workers} local worker processes"
             link = self.dashboard_link
             self.announce(f"running on {where}" + (f"; dashboard {link}" if link else ""))
+            trimming = sorted(set(self._client.run(_malloc_trim_threshold).values()) - {None})
+            if trimming:
+                self.announce(
+                    f"note: the workers run with MALLOC_TRIM_THRESHOLD_={','.join(trimming)} (a Dask default), "
+                    "which makes solves up to 2x slower; start them without it (see popocp.studies.executor)"
+                )
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -231,6 +256,11 @@ class Executor:
                 yield position[future.key], value
         finally:
             self._client.cancel(futures)
+
+
+def _malloc_trim_threshold() -> str | None:
+    """``MALLOC_TRIM_THRESHOLD_`` of the process this runs in (a worker), or None where it is not set."""
+    return os.environ.get("MALLOC_TRIM_THRESHOLD_")
 
 
 def _guarded(function: Callable[[Any], Any], item: Any) -> Any:

@@ -5,12 +5,14 @@ The output directory holds
 - ``cases/<id>/``: each case's usual result files (:meth:`popocp.Result.save`), ``simulate.json`` with
   ``robots``; ``<id>`` is the case's hash (:func:`popocp.studies.cases.case_id`);
 - ``sweep.csv`` and ``sweep.json``: one row per case, in the sweep's order (:data:`COLUMNS` after the varied
-  keys), rewritten atomically after every finished case, so they always describe what is on disk;
+  keys), rewritten atomically as cases finish (at most once a second, :class:`_Tables`), at an interruption
+  and at the end;
 - ``sweep.png``: J and the switching times against the varied key, or a heat map of J over two keys.
 
 ``sweep.json``'s ``status`` is ``running`` while the sweep runs, ``interrupted`` after Ctrl-C and ``complete``
 at the end. A case's directory appears at once when the case finishes (:func:`popocp.io.write_directory`), so
-``--resume`` skips exactly the cases whose directory is there and re-runs the rest.
+``--resume`` skips exactly the cases whose directory is there and re-runs the rest, even if the process was
+killed between two writes of the tables.
 
 The workers solve, draw and write each case into a temporary directory and send its files back; this process
 is the only one that writes the output directory, so nothing needs a shared file system. A case that raises is
@@ -347,8 +349,13 @@ def run(
     if announce and resume:
         announce(f"resuming: {len(sweep.cases) - len(todo)} of {len(sweep.cases)} cases are done")
     sweep.status = "running"
-    _write_tables(sweep, directory)
+    tables = _Tables(sweep, directory)
+    tables.write()
     tasks = [_task(case, sweep, in_process=not executor.parallel) for case in todo]
+    from popocp.plotting.figures import preload as preload_pyplot, save_figure
+
+    if executor.parallel:
+        preload_pyplot()  # for sweep.png, while this process waits for the workers
     try:
         with executor:
             for position, outcome in executor.map(solve_case, tasks, progress="sweep"):
@@ -366,16 +373,14 @@ def run(
                     )
                     sweep.rows[case.index] = {**sweep.pending_row(case), **outcome.row}
                 sweep.wall_time_s = time.perf_counter() - clock
-                _write_tables(sweep, directory)
+                tables.write_soon()
     except KeyboardInterrupt:
         sweep.status, sweep.wall_time_s = "interrupted", time.perf_counter() - clock
-        _write_tables(sweep, directory)
+        tables.write()
         raise
     sweep.status, sweep.wall_time_s = "complete", time.perf_counter() - clock
-    from popocp.plotting.figures import save_figure
-
     save_figure(sweep.plot(), directory / "sweep.png")
-    _write_tables(sweep, directory)
+    tables.write()
     return sweep
 
 
@@ -488,9 +493,31 @@ def _claim(directory: Path, resume: bool) -> None:
     directory.mkdir(parents=True, exist_ok=True)
 
 
-def _write_tables(sweep: Sweep, directory: Path) -> None:
-    write_atomic(directory / "sweep.csv", sweep.csv_text())
-    write_json(directory / "sweep.json", sweep.summary())
+class _Tables:
+    """Writes ``sweep.csv`` and ``sweep.json`` atomically; :meth:`write_soon` at most once per :data:`INTERVAL_S`.
+
+    Each write holds every row, so writing after every case would cost time quadratic in the cases (a sweep of
+    :data:`~popocp.studies.cases.MAX_CASES` cases: 10^8 rows written). The pause after a write is also at least
+    ten times the write's own duration, so that writing stays a small part of this process's time.
+    """
+
+    INTERVAL_S = 1.0
+
+    def __init__(self, sweep: Sweep, directory: Path):
+        self.sweep, self.directory = sweep, directory
+        self.due = 0.0
+
+    def write(self) -> None:
+        start = time.perf_counter()
+        write_atomic(self.directory / "sweep.csv", self.sweep.csv_text())
+        write_json(self.directory / "sweep.json", self.sweep.summary())
+        end = time.perf_counter()
+        self.due = end + max(self.INTERVAL_S, 10 * (end - start))
+
+    def write_soon(self) -> None:
+        """Write if the pause after the last write is over (a case finished)."""
+        if time.perf_counter() >= self.due:
+            self.write()
 
 
 def _unpack(files: Mapping[str, bytes], staging: Path) -> None:
