@@ -9,7 +9,9 @@ benchmarks/sweep_study.py [--repeats R] [--quick]``. Writes ``benchmarks/SWEEP.m
    numbers of both runs must be identical.
 2. **Overhead**: a 64-case ε sweep of a tiny spec (16 cells, 10 intervals, one start): the whole command's wall
    time against the sum of the cases' solve times (``wall_time_s`` of each case), without and with the
-   per-case figures, in this process, and on two workers (against half the sum).
+   per-case figures, in this process, and on two workers (against half the sum). A 1-case sweep of the same
+   spec, run beside each, splits the overhead into what a sweep pays once (start-up, imports, the cluster,
+   sweep.png) and what it pays per case (validation, writing, scheduling).
 """
 
 from __future__ import annotations
@@ -94,14 +96,18 @@ def main() -> None:
         if args.figures:
             runs.insert(1, ("workers 1, figures", ["--workers", "1"]))
         for label, extra in runs:
-            ratios, walls, sums = [], [], []
+            ratios, walls, sums, fixed, per_case = [], [], [], [], []
+            parallel = 2 if "workers 2" in label else 1
             for _ in range(repeats):
                 wall, summary = sweep([*TINY, "--vary", "epsilon=1e-6:1e-1:64:log", *extra], scratch / "overhead")
                 total = sum(row["wall_time_s"] for row in summary["rows"])
-                share = total / (2 if "workers 2" in label else 1)
+                one_wall, one = sweep([*TINY, "--vary", "epsilon=1e-6", *extra], scratch / "overhead1")
+                one_total = one["rows"][0]["wall_time_s"]
                 walls.append(wall)
                 sums.append(total)
-                ratios.append(wall / share - 1)
+                ratios.append(wall / (total / parallel) - 1)
+                fixed.append(one_wall - one_total)
+                per_case.append((wall - one_wall) / ((total - one_total) / parallel) - 1)
             overhead.append(
                 {
                     "run": label,
@@ -109,6 +115,10 @@ def main() -> None:
                     "solve_sums_s": sums,
                     "overheads": ratios,
                     "median_overhead": statistics.median(ratios),
+                    "fixed_s": fixed,
+                    "per_case_overheads": per_case,
+                    "median_fixed_s": statistics.median(fixed),
+                    "median_per_case_overhead": statistics.median(per_case),
                 }
             )
         out["overhead"] = overhead
@@ -147,13 +157,19 @@ def main() -> None:
             "it), minus 1. Target ≤ 10%."
         ),
         "",
-        "| run | wall [s] | sum of solve times [s] | overhead |",
-        "|---|---:|---:|---:|",
+        (
+            "Split by a 1-case sweep run beside it: *once* = its wall time minus its solve time (start-up, imports, "
+            "the cluster, sweep.png); *per case* = the other 63 cases' extra wall time over their solve times."
+        ),
+        "",
+        "| run | wall [s] | sum of solve times [s] | overhead | once [s] | per case |",
+        "|---|---:|---:|---:|---:|---:|",
     ]
     for row in out["overhead"]:
         lines.append(
             f"| {row['run']} | {statistics.median(row['walls_s']):.1f} | "
-            f"{statistics.median(row['solve_sums_s']):.1f} | **{100 * row['median_overhead']:.1f}%** |"
+            f"{statistics.median(row['solve_sums_s']):.1f} | **{100 * row['median_overhead']:.1f}%** | "
+            f"{row['median_fixed_s']:.2f} | {100 * row['median_per_case_overhead']:.1f}% |"
         )
     (HERE / "SWEEP.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
