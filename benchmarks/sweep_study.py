@@ -62,31 +62,35 @@ def main() -> None:
     parser.add_argument("--figures", action="store_true", help="also time the tiny sweep with every case's figures")
     args = parser.parse_args()
     repeats = 1 if args.quick else args.repeats
-    paper = TINY if args.quick else ONE_START
     scratch = Path(tempfile.mkdtemp(prefix="popocp-sweep-bench-"))
     out: dict = {"commit": commit(), "machine": machine(), "repeats": repeats}
     try:
-        speed = {1: [], 2: []}
-        found = {}
-        for _ in range(repeats):
-            for workers in (1, 2):
-                wall, summary = sweep(
-                    [*paper, "--vary", "epsilon=1e-8:1e-1:8:log", "--workers", str(workers)],
-                    scratch / f"speed{workers}",
-                )
-                speed[workers].append(wall)
-                found.setdefault(workers, numbers(summary))
-                assert numbers(summary) == found[workers], "a repeat changed the numbers"
-        identical = found[1] == found[2]
-        serial, parallel = statistics.median(speed[1]), statistics.median(speed[2])
-        out["speedup"] = {
-            "walls_workers1_s": speed[1],
-            "walls_workers2_s": speed[2],
-            "median_workers1_s": serial,
-            "median_workers2_s": parallel,
-            "speedup": serial / parallel,
-            "identical": identical,
-        }
+        out["speedup"] = []
+        for label, spec_settings in (("the spec as it is (3 starts)", []), ("one start", ONE_START)):
+            settings = TINY if args.quick else spec_settings
+            speed: dict[int, list[float]] = {1: [], 2: []}
+            found = {}
+            for _ in range(repeats):
+                for workers in (1, 2):
+                    wall, summary = sweep(
+                        [*settings, "--vary", "epsilon=1e-8:1e-1:8:log", "--workers", str(workers)],
+                        scratch / f"speed{workers}",
+                    )
+                    speed[workers].append(wall)
+                    found.setdefault(workers, numbers(summary))
+                    assert numbers(summary) == found[workers], "a repeat changed the numbers"
+            serial, parallel = statistics.median(speed[1]), statistics.median(speed[2])
+            out["speedup"].append(
+                {
+                    "run": label,
+                    "walls_workers1_s": speed[1],
+                    "walls_workers2_s": speed[2],
+                    "median_workers1_s": serial,
+                    "median_workers2_s": parallel,
+                    "speedup": serial / parallel,
+                    "identical": found[1] == found[2],
+                }
+            )
 
         overhead = []
         runs = [
@@ -126,7 +130,6 @@ def main() -> None:
         shutil.rmtree(scratch, ignore_errors=True)
 
     (HERE / "sweep.json").write_text(json.dumps(out, indent=2) + "\n")
-    s = out["speedup"]
     how = f"medians of {repeats} alternating repeats" if repeats > 1 else "one run of each"
     lines = [
         "# Sweeps on Dask (issue #17)",
@@ -139,15 +142,15 @@ def main() -> None:
             "file)."
         ),
         "",
-        "## Parallel speed-up: 8-case ε sweep of the paper's problem (1e-8 … 1e-1, one start)"
+        "## Parallel speed-up: 8-case ε sweep of the paper's problem (1e-8 … 1e-1)"
         + (" — QUICK: tiny cases" if args.quick else ""),
         "",
-        "| | --workers 1 | --workers 2 | speed-up | target | numbers identical |",
+        "| paper's spec | --workers 1 [s] | --workers 2 [s] | speed-up | target | numbers identical |",
         "|---|---:|---:|---:|---:|---|",
-        (
-            f"| wall [s] | {s['median_workers1_s']:.1f} | {s['median_workers2_s']:.1f} "
-            f"| **{s['speedup']:.2f}×** | ≥ 1.7× "
-            f"| {'yes' if s['identical'] else 'NO'} |"
+        *(
+            f"| {s['run']} | {s['median_workers1_s']:.1f} | {s['median_workers2_s']:.1f} "
+            f"| **{s['speedup']:.2f}×** | ≥ 1.7× | {'yes' if s['identical'] else 'NO'} |"
+            for s in out["speedup"]
         ),
         "",
         "## Overhead: 64-case ε sweep of a tiny spec (16 cells, 10 intervals, one start)",

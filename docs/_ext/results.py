@@ -465,18 +465,25 @@ def t_sweep(_: dict) -> list[str]:
     if data is None:
         return ["*`benchmarks/sweep.json` is not committed yet: `benchmarks/sweep_study.py` writes it.*"]
     lines = []
-    s = data.get("speedup")
-    if s:
+    speedups = data.get("speedup") or []
+    if speedups:
         lines += table(
-            ["8-case ε sweep of the paper's problem", "--workers 1", "--workers 2", "speed-up", "numbers identical"],
+            [
+                "8-case ε sweep of the paper's problem",
+                "--workers 1 [s]",
+                "--workers 2 [s]",
+                "speed-up",
+                "numbers identical",
+            ],
             [
                 [
-                    "wall [s]",
+                    s["run"],
                     sec(s["median_workers1_s"]),
                     sec(s["median_workers2_s"]),
                     f"{s['speedup']:.2f}×",
                     "yes" if s["identical"] else "no",
                 ]
+                for s in speedups
             ],
         )
         lines.append("")
@@ -484,13 +491,22 @@ def t_sweep(_: dict) -> list[str]:
         import statistics
 
         lines += table(
-            ["64-case ε sweep of a tiny spec", "wall [s]", "sum of solve times [s]", "overhead"],
+            [
+                "64-case ε sweep of a tiny spec",
+                "wall [s]",
+                "sum of solve times [s]",
+                "overhead",
+                "once [s]",
+                "per case",
+            ],
             [
                 [
                     r["run"],
                     sec(statistics.median(r["walls_s"])),
                     sec(statistics.median(r["solve_sums_s"])),
                     f"{100 * r['median_overhead']:.1f}%",
+                    sec(r["median_fixed_s"]),
+                    f"{100 * r['median_per_case_overhead']:.1f}%",
                 ]
                 for r in data["overhead"]
             ],
