@@ -554,8 +554,14 @@ def write_results(rows: list[dict], info: dict) -> None:
         "# popocp benchmarks",
         "",
         (
-            f"Machine: {info['cpu']}, {info['cores']} cores; Python {info['python']}, casadi {info['casadi']} "
-            f"(bundled Ipopt + MUMPS), numpy {info['numpy']}, scipy {info['scipy']}; {info['date']}."
+            f"Last run: {info['cpu']}, {info['cores']} cores; Python {info['python']}, casadi {info['casadi']} "
+            f"(bundled Ipopt + MUMPS), numpy {info['numpy']}, scipy {info['scipy']}; {info['date']}. "
+            "Each row was measured on the machine of its commit: "
+            + "; ".join(
+                f"{cpu}: {', '.join(sorted({str(r.get('commit', '–')) for r in rows if r.get('machine') == cpu}))}"
+                for cpu in sorted({str(r.get("machine")) for r in rows})
+            )
+            + "."
         ),
         (
             "Written by `benchmarks/run.py`. Every job runs in a fresh process; *wall* is that process's whole life "
@@ -642,6 +648,11 @@ def write_results(rows: list[dict], info: dict) -> None:
     write_json(HERE / "results.json", {"machine": info, "richardson_J": reference, "rows": rows})
 
 
+def stored_rows(stored: dict) -> list[dict]:
+    """The rows of a results.json, each with the machine it ran on (rows written before rows had one: the file's)."""
+    return [{"machine": stored["machine"]["cpu"], **row} for row in stored["rows"]]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="one repeat, small grids (checks the script)")
@@ -655,7 +666,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.report:
         stored = json.loads((HERE / "results.json").read_text())
-        write_results(stored["rows"], stored["machine"])
+        write_results(stored_rows(stored), stored["machine"])
         return
     cases = set(args.cases.split(","))
     repeats = 1 if args.quick else 3
@@ -663,7 +674,7 @@ def main() -> None:
     info = machine()
     previous = HERE / "results.json"
     if previous.exists():  # keep the rows of the case groups not rerun now
-        rows = [r for r in json.loads(previous.read_text())["rows"] if r["case"].split(",")[0] not in cases]
+        rows = [r for r in stored_rows(json.loads(previous.read_text())) if r["case"].split(",")[0] not in cases]
     for name, make in (
         ("profile", lambda: profile_cases([100, 128, 200, 400])),  # grids of the 1D paper problem
         ("Monte Carlo", lambda: montecarlo_cases(10**4 if args.quick else 10**6, repeats)),
@@ -684,7 +695,7 @@ def main() -> None:
     ):
         if name in cases:
             print(f"benchmarks: {name} …", flush=True)
-            rows += make()
+            rows += [{**row, "machine": info["cpu"]} for row in make()]
             write_results(rows, info)  # keep what has been measured if a later case is interrupted
     print((HERE / "RESULTS.md").read_text())
 
