@@ -83,9 +83,9 @@ def commit() -> str:
         "--untracked-files=no",
         "--",
         ".",
-        ":!benchmarks/RESULTS.md",
-        ":!benchmarks/results.json",
-    )  # the run rewrites these itself
+        ":!benchmarks/*.md",
+        ":!benchmarks/*.json",
+    )  # the benchmark scripts' own outputs (RESULTS.md, SWEEP.md, sweep.json, …), which a run rewrites
     return git("rev-parse", "--short", "HEAD") + ("+" if changed else "")
 
 

@@ -194,7 +194,9 @@ def test_the_results_pages_carry_the_committed_numbers(site):
     assert all(f"{s['optimum']['relative_l2']:.3f}" in benchmarks for s in shaping["specs"].values())
     sweep = ROOT / "benchmarks" / "sweep.json"
     if sweep.exists():
-        assert f"{json.loads(sweep.read_text())['speedup']['speedup']:.2f}×" in benchmarks
+        study = json.loads(sweep.read_text())
+        assert all(f"{row['speedup']:.2f}×" in benchmarks for row in study["speedup"])
+        assert all(f"{100 * row['median_per_case_overhead']:.1f}%" in benchmarks for row in study["overhead"])
 
 
 def test_the_platoon_page_keeps_its_tables(site):

@@ -203,6 +203,13 @@ def test_a_bad_value_in_one_case_exits_2_before_anything_runs(capsys, tmp_path):
         assert not out_dir.exists()
 
 
+def test_a_scheduler_that_cannot_be_reached_exits_2_and_leaves_no_running_sweep(capsys, tmp_path):
+    out_dir = tmp_path / "unreached"
+    code, _, err = sweep_cli(capsys, "--vary", "epsilon=1,2", "--scheduler", "tcp://127.0.0.1:1", "-o", out_dir)
+    assert code == 2 and "cannot reach scheduler tcp://127.0.0.1:1" in err and len(err.splitlines()) == 1, err
+    assert not (out_dir / "sweep.json").exists()
+
+
 def test_without_dask_more_than_one_worker_says_how_to_install_it(tmp_path):
     script = (
         "import sys; sys.modules['distributed'] = None\n"  # as if the extra were not installed

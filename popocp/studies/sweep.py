@@ -348,16 +348,16 @@ def run(
             todo.append(case)
     if announce and resume:
         announce(f"resuming: {len(sweep.cases) - len(todo)} of {len(sweep.cases)} cases are done")
-    sweep.status = "running"
-    tables = _Tables(sweep, directory)
-    tables.write()
     tasks = [_task(case, sweep, in_process=not executor.parallel) for case in todo]
     from popocp.plotting.figures import preload as preload_pyplot, save_figure
 
-    if executor.parallel:
-        preload_pyplot()  # for sweep.png, while this process waits for the workers
-    try:
-        with executor:
+    tables = _Tables(sweep, directory)
+    with executor:  # first: a cluster that cannot be reached leaves no sweep.json that says "running"
+        if executor.parallel:
+            preload_pyplot()  # for sweep.png, while this process waits for the workers
+        sweep.status = "running"
+        tables.write()
+        try:
             for position, outcome in executor.map(solve_case, tasks, progress="sweep"):
                 case = todo[position]
                 if isinstance(outcome, TaskError):
@@ -374,10 +374,10 @@ def run(
                     sweep.rows[case.index] = {**sweep.pending_row(case), **outcome.row}
                 sweep.wall_time_s = time.perf_counter() - clock
                 tables.write_soon()
-    except KeyboardInterrupt:
-        sweep.status, sweep.wall_time_s = "interrupted", time.perf_counter() - clock
-        tables.write()
-        raise
+        except KeyboardInterrupt:
+            sweep.status, sweep.wall_time_s = "interrupted", time.perf_counter() - clock
+            tables.write()
+            raise
     sweep.status, sweep.wall_time_s = "complete", time.perf_counter() - clock
     save_figure(sweep.plot(), directory / "sweep.png")
     tables.write()
