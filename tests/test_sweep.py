@@ -163,6 +163,30 @@ def test_a_failing_case_is_a_row_with_its_message_and_the_exit_code_is_1(capsys,
     assert json.loads((tmp_path / "sweep.json").read_text())["status"] == "complete"
 
 
+def test_the_tables_are_rewritten_at_most_once_a_second_and_always_when_asked(tmp_path, monkeypatch):
+    """A sweep of many cases writes its tables at a bounded rate (each write holds every row), not per case."""
+    from popocp.studies import sweep as sweep_module
+
+    problem = popocp.load(PAPER_SPEC, SMALL[1::2])
+    study = sweep_module.prepare(problem, ["epsilon=1e-3,1e-2"], figures=False)
+    study.rows = {case.index: study.pending_row(case) for case in study.cases}
+    now = [100.0]
+    monkeypatch.setattr(sweep_module.time, "perf_counter", lambda: now[0])
+    tables = sweep_module._Tables(study, tmp_path)
+    tables.write()
+    first = (tmp_path / "sweep.json").stat().st_mtime_ns
+    (tmp_path / "sweep.json").unlink()
+    now[0] += 0.5
+    tables.write_soon()  # within the second: not written
+    assert not (tmp_path / "sweep.json").exists()
+    now[0] += 0.6
+    tables.write_soon()  # the second is over
+    assert (tmp_path / "sweep.json").exists() and (tmp_path / "sweep.csv").exists()
+    (tmp_path / "sweep.json").unlink()
+    tables.write()  # at an interruption and at the end: always
+    assert (tmp_path / "sweep.json").stat().st_mtime_ns >= first
+
+
 def test_resume_recomputes_nothing_and_only_what_is_missing(capsys, tmp_path):
     arguments = ("--vary", "epsilon=1e-4,1e-3,1e-2", "--robots", 2000, "--workers", 1, "-o", tmp_path)
     assert sweep_cli(capsys, *arguments)[0] == 0
