@@ -337,3 +337,27 @@ def test_an_unexpected_error_is_a_traceback_not_exit_2(monkeypatch):
         cli.main(
             ["simulate", str(PAPER), "--controls", str(PAPER.parent / "paper_fig3_schedule.csv"), "--robots", "10"]
         )
+
+
+@pytest.mark.parametrize(
+    ("value", "wanted"),
+    [
+        ("0", "presolve_max_iter"),
+        ("-3", "presolve_max_iter"),
+        ("1.5", "presolve_max_iter"),
+        ("x", "presolve_max_iter"),
+        ("true", "presolve_max_iter"),
+    ],
+)
+def test_a_bad_presolve_limit_is_one_line_and_exit_2(capsys, value, wanted):
+    code, out, err = run(capsys, ["solve", PAPER, "--set", f"transcription.presolve_max_iter={value}", "-o", "x"])
+    assert code == 2 and out == "" and len(err.splitlines()) == 1 and wanted in err, err
+
+
+def test_iteration_limits_written_as_floats_are_integers():
+    """JSON Schema's integer admits 5.0; the limits reach range() as int (a float raised a TypeError there)."""
+    import popocp
+
+    problem = popocp.load(PAPER, ["transcription.presolve_max_iter=5.0", "solver.ncg.max_iter=7.0"])
+    assert type(problem.transcription.presolve_max_iter) is int and problem.transcription.presolve_max_iter == 5
+    assert type(problem.solver.ncg["max_iter"]) is int and problem.solver.ncg["max_iter"] == 7

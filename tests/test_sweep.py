@@ -163,7 +163,7 @@ def test_a_failing_case_is_a_row_with_its_message_and_the_exit_code_is_1(capsys,
     assert json.loads((tmp_path / "sweep.json").read_text())["status"] == "complete"
 
 
-def test_the_tables_are_rewritten_at_most_once_a_second_and_always_when_asked(tmp_path, monkeypatch):
+def test_the_tables_are_rewritten_at_most_once_a_second_and_always_when_asked(tmp_path):
     """A sweep of many cases writes its tables at a bounded rate (each write holds every row), not per case."""
     from popocp.studies import sweep as sweep_module
 
@@ -171,20 +171,33 @@ def test_the_tables_are_rewritten_at_most_once_a_second_and_always_when_asked(tm
     study = sweep_module.prepare(problem, ["epsilon=1e-3,1e-2"], figures=False)
     study.rows = {case.index: study.pending_row(case) for case in study.cases}
     now = [100.0]
-    monkeypatch.setattr(sweep_module.time, "perf_counter", lambda: now[0])
-    tables = sweep_module._Tables(study, tmp_path)
+    tables = sweep_module._Tables(study, tmp_path, clock=lambda: now[0])
+    table = tmp_path / "sweep.json"
     tables.write()
-    first = (tmp_path / "sweep.json").stat().st_mtime_ns
-    (tmp_path / "sweep.json").unlink()
+    assert table.exists()
+    table.unlink()
     now[0] += 0.5
     tables.write_soon()  # within the second: not written
-    assert not (tmp_path / "sweep.json").exists()
+    assert not table.exists()
     now[0] += 0.6
     tables.write_soon()  # the second is over
-    assert (tmp_path / "sweep.json").exists() and (tmp_path / "sweep.csv").exists()
-    (tmp_path / "sweep.json").unlink()
+    assert table.exists() and (tmp_path / "sweep.csv").exists()
+    table.unlink()
+    now[0] += 0.1
     tables.write()  # at an interruption and at the end: always
-    assert (tmp_path / "sweep.json").stat().st_mtime_ns >= first
+    assert table.exists()
+
+
+def test_a_sweep_ends_with_every_row_written_however_long_the_pause(tmp_path, monkeypatch):
+    from popocp.studies import sweep as sweep_module
+
+    monkeypatch.setattr(sweep_module._Tables, "INTERVAL_S", 1e9)  # no write while the cases run
+    problem = popocp.load(PAPER_SPEC, SMALL[1::2])
+    popocp.sweep(problem, ["epsilon=1e-3:1e-2:3:log"], tmp_path, workers=1, figures=False)
+    summary = json.loads((tmp_path / "sweep.json").read_text())
+    assert summary["status"] == "complete" and summary["complete"]
+    assert [r["status"] for r in summary["rows"]] == ["Solve_Succeeded"] * 3
+    assert len((tmp_path / "sweep.csv").read_text().splitlines()) == 4
 
 
 def test_resume_recomputes_nothing_and_only_what_is_missing(capsys, tmp_path):
@@ -250,7 +263,7 @@ def test_on_an_existing_scheduler_the_numbers_equal_the_serial_run(capsys, tmp_p
     arguments = ("--vary", "epsilon=1e-3,1e-2", "--vary", "parameters.k1=0.4,0.5", "--robots", 3000, "--seed", 7)
     code, out, _ = sweep_cli(capsys, *arguments, "--scheduler", cluster.scheduler_address, "-o", tmp_path / "remote")
     assert code == 0 and f"scheduler {cluster.scheduler_address}" in out
-    assert "MALLOC_TRIM_THRESHOLD_=65536" in out  # this cluster has Dask's defaults: the user is told
+    assert "MALLOC_TRIM_THRESHOLD_=" in out  # this cluster has Dask's defaults: the user is told
     code, _, _ = sweep_cli(capsys, *arguments, "--workers", 1, "-o", tmp_path / "serial")
     assert code == 0
     remote, serial = rows(tmp_path / "remote"), rows(tmp_path / "serial")
@@ -353,3 +366,5 @@ def test_ctrl_c_stops_the_sweep_with_exit_130_and_says_interrupted(tmp_path):
     assert summary["status"] == "interrupted" and not summary["complete"]
     done = [r for r in summary["rows"] if r["status"] != "pending"]
     assert 1 <= len(done) < 40 and all((out / r["directory"] / "summary.json").exists() for r in done)
+    on_disk = {path.name for path in (out / "cases").iterdir() if (path / "summary.json").exists()}
+    assert {r["id"] for r in done} <= on_disk and len(on_disk) - len(done) <= 1  # at most the case in flight

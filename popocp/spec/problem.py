@@ -838,10 +838,12 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[Path_, int] 
             transcription["method"],
             None if steps == "auto" else steps,
             transcription["presolve"],
-            transcription["presolve_max_iter"],
+            int(transcription["presolve_max_iter"]),  # JSON Schema's integer admits 5.0
         ),
         solver=SolverSettings(
-            solver_name, {**solver.get("ipopt", {}), **solver.get("options", {})}, dict(solver["ncg"])
+            solver_name,
+            {**solver.get("ipopt", {}), **solver.get("options", {})},
+            {key: int(value) if key in ("max_iter", "restart") else value for key, value in solver["ncg"].items()},
         ),
         closed_loop=dict(merged.get("closed_loop", {})),
         multistart=MultistartSettings(random_starts, tuple(int(s) for s in shifts), int(merged["multistart"]["seed"])),

@@ -13,8 +13,9 @@ Some of Dask's defaults slow popocp's solves, and a local cluster runs without t
 (:data:`LOCAL_WORKER_CONFIG`):
 
 - ``MALLOC_TRIM_THRESHOLD_=65536`` (``distributed.nanny.pre-spawn-environ``) makes glibc return freed memory to
-  the system at once: every array of more than 64 KiB is then mapped and unmapped afresh, and a solve of the
-  paper's problem took 2.3x as long (1.18 million page faults instead of 2,300; measured here);
+  the system at once, and setting it also fixes glibc's mmap threshold at 128 KiB: the larger arrays of a solve
+  are then mapped and unmapped afresh, and a one-start solve of the paper's problem took 2.3x as long (one run
+  on the development machine: 1.18 million page faults instead of 2,300);
 - the statistical profiler (``distributed.worker.profile.enabled``) samples every Python stack each 10 ms, which
   took the GIL often enough to make a solve 1.5-2x slower;
 - the event loops' 20 ms tick, the 0.5 s system monitor and the 0.1 s memory monitor wake every worker and the
@@ -196,17 +197,28 @@ class Executor:
                 f"cannot reach {where}: {str(error).splitlines()[0] if str(error) else type(error).__name__}",
                 source="--scheduler" if self.scheduler else "--workers",
             ) from None
+        except BaseException:  # Ctrl-C while the cluster starts: stop what started, restore the configuration
+            self.__exit__(None, None, None)
+            raise
         if self.announce is not None:
             where = f"scheduler {self.scheduler}" if self.scheduler else f"{self.workers} local worker processes"
             link = self.dashboard_link
             self.announce(f"running on {where}" + (f"; dashboard {link}" if link else ""))
-            trimming = sorted(set(self._client.run(_malloc_trim_threshold).values()) - {None})
+            trimming = self._malloc_trimming()
             if trimming:
                 self.announce(
-                    f"note: the workers run with MALLOC_TRIM_THRESHOLD_={','.join(trimming)} (a Dask default), "
-                    "which makes solves up to 2x slower; start them without it (see popocp.studies.executor)"
+                    f"note: the workers run with MALLOC_TRIM_THRESHOLD_={','.join(trimming)} (Dask sets 65536 by "
+                    "default), which makes solves up to 2x slower; start them without it (see popocp.studies.executor)"
                 )
         return self
+
+    def _malloc_trimming(self) -> list[str]:
+        """The workers' values of ``MALLOC_TRIM_THRESHOLD_`` where set; [] if they cannot be asked (only a note)."""
+        try:
+            found = self._client.run(os.getenv, "MALLOC_TRIM_THRESHOLD_")
+        except Exception:  # noqa: BLE001 - a worker that cannot answer only costs the note
+            return []
+        return sorted({value for value in found.values() if value is not None})
 
     def __exit__(self, *exc: object) -> None:
         if self._client is not None:
@@ -256,11 +268,6 @@ class Executor:
                 yield position[future.key], value
         finally:
             self._client.cancel(futures)
-
-
-def _malloc_trim_threshold() -> str | None:
-    """``MALLOC_TRIM_THRESHOLD_`` of the process this runs in (a worker), or None where it is not set."""
-    return os.environ.get("MALLOC_TRIM_THRESHOLD_")
 
 
 def _guarded(function: Callable[[Any], Any], item: Any) -> Any:

@@ -5,8 +5,9 @@ The output directory holds
 - ``cases/<id>/``: each case's usual result files (:meth:`popocp.Result.save`), ``simulate.json`` with
   ``robots``; ``<id>`` is the case's hash (:func:`popocp.studies.cases.case_id`);
 - ``sweep.csv`` and ``sweep.json``: one row per case, in the sweep's order (:data:`COLUMNS` after the varied
-  keys), rewritten atomically as cases finish (at most once a second, :class:`_Tables`), at an interruption
-  and at the end;
+  keys), rewritten atomically when a case finishes and the last write is a second old (:class:`_Tables`),
+  and always at an interruption and at the end: a row can wait for the next case to finish, while the case's
+  directory is already complete;
 - ``sweep.png``: J and the switching times against the varied key, or a heat map of J over two keys.
 
 ``sweep.json``'s ``status`` is ``running`` while the sweep runs, ``interrupted`` after Ctrl-C and ``complete``
@@ -335,7 +336,8 @@ def run(
     SpecError
         If ``directory`` is a file, holds something that is not a sweep, or (without ``resume``) an earlier sweep.
     KeyboardInterrupt
-        After ``sweep.json`` says ``interrupted``; the finished cases stay.
+        After ``sweep.json`` says ``interrupted`` (as after any other error once the sweep has started) and
+        holds every finished case; the cases' directories stay.
     """
     clock = time.perf_counter()
     directory = Path(directory)
@@ -352,12 +354,13 @@ def run(
     from popocp.plotting.figures import preload as preload_pyplot, save_figure
 
     tables = _Tables(sweep, directory)
-    with executor:  # first: a cluster that cannot be reached leaves no sweep.json that says "running"
-        if executor.parallel:
-            preload_pyplot()  # for sweep.png, while this process waits for the workers
-        sweep.status = "running"
-        tables.write()
-        try:
+    started = False
+    try:
+        with executor:  # first: a cluster that cannot be reached leaves no sweep.json that says "running"
+            if executor.parallel:
+                preload_pyplot()  # for sweep.png, while this process waits for the workers
+            sweep.status, started = "running", True
+            tables.write()
             for position, outcome in executor.map(solve_case, tasks, progress="sweep"):
                 case = todo[position]
                 if isinstance(outcome, TaskError):
@@ -374,12 +377,14 @@ def run(
                     sweep.rows[case.index] = {**sweep.pending_row(case), **outcome.row}
                 sweep.wall_time_s = time.perf_counter() - clock
                 tables.write_soon()
-        except KeyboardInterrupt:
+            tables.write()  # every case, before the cluster stops
+        save_figure(sweep.plot(), directory / "sweep.png")
+    except BaseException:
+        if started:  # Ctrl-C or an error: the tables say so and hold every case that finished
             sweep.status, sweep.wall_time_s = "interrupted", time.perf_counter() - clock
             tables.write()
-            raise
+        raise
     sweep.status, sweep.wall_time_s = "complete", time.perf_counter() - clock
-    save_figure(sweep.plot(), directory / "sweep.png")
     tables.write()
     return sweep
 
@@ -503,20 +508,20 @@ class _Tables:
 
     INTERVAL_S = 1.0
 
-    def __init__(self, sweep: Sweep, directory: Path):
-        self.sweep, self.directory = sweep, directory
+    def __init__(self, sweep: Sweep, directory: Path, clock: Callable[[], float] = time.perf_counter):
+        self.sweep, self.directory, self.clock = sweep, directory, clock
         self.due = 0.0
 
     def write(self) -> None:
-        start = time.perf_counter()
+        start = self.clock()
         write_atomic(self.directory / "sweep.csv", self.sweep.csv_text())
         write_json(self.directory / "sweep.json", self.sweep.summary())
-        end = time.perf_counter()
+        end = self.clock()
         self.due = end + max(self.INTERVAL_S, 10 * (end - start))
 
     def write_soon(self) -> None:
         """Write if the pause after the last write is over (a case finished)."""
-        if time.perf_counter() >= self.due:
+        if self.clock() >= self.due:
             self.write()
 
 
