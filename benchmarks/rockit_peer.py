@@ -71,5 +71,5 @@ def solve_with_rockit(problem, ipopt: dict | None = None) -> dict:
         "solve_s": solve,
         "iterations": int(stats["iter_count"]),
         "status": str(stats["return_status"]),
-        "J_eps": float(reduced.objective(controls_found)),
+        "J_eps": float(reduced.objective_value(controls_found)),
     }

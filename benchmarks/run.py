@@ -445,8 +445,8 @@ def targets(rows: list[dict], reference: float | None) -> list[str]:
     peers = [r for r in rows if r["case"].startswith("peer")]
     if peers:
         largest = max(r["cells"] for r in peers)
-        rockit = next((r for r in peers if "rockit" in r["case"] and r["cells"] == largest and "wall_s" in r), None)
-        ours = next((r for r in peers if "default" in r["case"] and r["cells"] == largest and "wall_s" in r), None)
+        rockit = next((r for r in peers if "rockit" in r["case"] and r["cells"] == largest and "J_eps" in r), None)
+        ours = next((r for r in peers if "default" in r["case"] and r["cells"] == largest and "J_eps" in r), None)
         if rockit and ours:
             speedup = rockit["wall_s"] / ours["wall_s"]
             out.append(
