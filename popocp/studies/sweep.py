@@ -10,8 +10,8 @@ The output directory holds
   directory is already complete;
 - ``sweep.png``: J and the switching times against the varied key, or a heat map of J over two keys.
 
-``sweep.json``'s ``status`` is ``running`` while the sweep runs, ``interrupted`` after Ctrl-C and ``complete``
-at the end. A case's directory appears at once when the case finishes (:func:`popocp.io.write_directory`), so
+``sweep.json``'s ``status`` is ``running`` while the sweep runs, ``interrupted`` after Ctrl-C (or any error once
+it has started) and ``complete`` at the end. A case's directory appears at once when the case finishes (:func:`popocp.io.write_directory`), so
 ``--resume`` skips exactly the cases whose directory is there and re-runs the rest, even if the process was
 killed between two writes of the tables.
 
