@@ -11,9 +11,9 @@ The output directory holds
 - ``sweep.png``: J and the switching times against the varied key, or a heat map of J over two keys.
 
 ``sweep.json``'s ``status`` is ``running`` while the sweep runs, ``interrupted`` after Ctrl-C (or any error once
-it has started) and ``complete`` at the end. A case's directory appears at once when the case finishes (:func:`popocp.io.write_directory`), so
-``--resume`` skips exactly the cases whose directory is there and re-runs the rest, even if the process was
-killed between two writes of the tables.
+it has started) and ``complete`` at the end. A case's directory appears at once when the case finishes
+(:func:`popocp.io.write_directory`), so ``--resume`` skips exactly the cases whose directory is there and re-runs
+the rest, even if the process was killed between two writes of the tables.
 
 The workers solve, draw and write each case into a temporary directory and send its files back; this process
 is the only one that writes the output directory, so nothing needs a shared file system. A case that raises is
