@@ -149,7 +149,8 @@ class PopulationModel:
     def switching_matrix(self, u: np.ndarray) -> np.ndarray:
         """``F_0[g] + Σ_c u_c G[c, g]`` of every profile group g, ``(P, N, N)``, for one control value ``u`` (C,).
 
-        For a :attr:`uniform` model the one slice is ``F_u(u)`` of eq. (2).
+        For a :attr:`uniform` model the one slice is ``F_u(u)`` of eq. (2). Controls ``(B, C)`` give
+        ``(B, P, N, N)``, one set per row.
         """
         constant, per_control = self.switching_matrices
         return constant + np.tensordot(np.asarray(u, dtype=float), per_control, axes=1)

@@ -30,11 +30,17 @@ def path(request, monkeypatch) -> str:
     return request.param
 
 
-@pytest.mark.parametrize("columns", [None, 1, 7])
+@pytest.mark.parametrize("columns", [None, 1, 7, (3, 5)])
 def test_product_matches_scipy(columns, path):
+    """Trailing axes of the operand are columns: ``(30, 3, 5)`` multiplies as its ``(30, 15)`` reshape."""
     rng = np.random.default_rng(3)
     matrix = sp.random(40, 30, density=0.2, random_state=4, format="coo")
-    x = rng.normal(size=(30,) if columns is None else (30, columns))
+    x = rng.normal(size=(30,) if columns is None else (30, *np.atleast_1d(columns)))
+    if x.ndim == 3:
+        np.testing.assert_allclose(
+            CSR.of(matrix) @ x, (matrix.tocsr() @ x.reshape(30, -1)).reshape(40, *x.shape[1:]), rtol=1e-14, atol=1e-14
+        )
+        return
     np.testing.assert_allclose(CSR.of(matrix) @ x, matrix.tocsr() @ x, rtol=1e-14, atol=1e-14)
     start = rng.normal(size=(40,) if columns is None else (40, columns))
     out = start.copy()
@@ -121,5 +127,26 @@ def test_generator_against_the_assembled_matrix(path):
         taylor = sum(np.linalg.matrix_power(h * matrix, m) / math.factorial(m) for m in range(5))
         np.testing.assert_allclose(generator.rk4(block), taylor @ block, rtol=1e-12, atol=1e-13)
         directions = [b.T if transpose else b for b in per_control]
-        np.testing.assert_allclose(generator.along(x), np.array([d @ x for d in directions]).T, atol=1e-14)
+        np.testing.assert_allclose(generator.along(x), np.array([d @ x for d in directions]), atol=1e-14)
         np.testing.assert_allclose(generator.along(block), np.array([d @ block for d in directions]), atol=1e-14)
+
+
+@pytest.mark.parametrize("profiled", [False, True], ids=["uniform", "zones"])
+def test_a_batch_of_generators_acts_as_each_generator_on_its_slice(profiled, path):
+    """``family.at(U)`` for ``(B, C)`` controls: slice b of ``(N*M, B, k)`` goes through ``A(u_b)``, exactly."""
+    zoned = [{"from": "a", "to": "b", "rate": "u", "where": "x < 2"}, {"from": "b", "to": "a", "rate": "v"}]
+    problem = two_state_problem(cells=12, intervals=4, **({"transitions": zoned} if profiled else {}))
+    disc = problem.discretize()
+    family = GeneratorFamily.build(disc, 0.07)
+    assert (family.profiles is not None) == profiled
+    rng = np.random.default_rng(11)
+    controls = rng.uniform(0, 1, size=(5, 2))
+    block = rng.normal(size=(disc.size, 5, 3))
+    for transpose in (False, True):
+        batch = family.at(controls, transpose)
+        assert batch.batched and not family.at(controls[0], transpose).batched
+        for apply in (lambda a, x: a @ x, lambda a, x: a.step(x), lambda a, x: np.moveaxis(a.along(x), 0, -1)):
+            together = apply(batch, block)
+            for b, u in enumerate(controls):
+                alone = apply(family.at(u, transpose), np.ascontiguousarray(block[:, b]))
+                np.testing.assert_allclose(together[:, b], alone, rtol=1e-14, atol=1e-15)

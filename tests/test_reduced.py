@@ -57,6 +57,22 @@ def test_hessian_matches_finite_differences_of_the_gradient():
     np.testing.assert_array_equal(hessian, hessian.T)
 
 
+def test_batches_of_intervals_give_the_same_derivatives(monkeypatch):
+    """The gradient and Hessian run the intervals in batches; one interval per batch gives the same numbers."""
+    from popocp.optimize import reduced as reduced_module
+
+    problem = two_state_problem(cells=24, intervals=7, transcription={"steps_per_interval": 3})
+    reduced = reduced_problem(problem)
+    controls = np.random.default_rng(6).uniform(0.1, 0.9, size=(problem.intervals, 2))
+    together = reduced.gradient(controls), reduced.hessian(controls)
+    assert len(list(reduced_module._batches(problem.intervals, 3 * reduced.discretization.size))) == 1
+    monkeypatch.setattr(reduced_module, "BATCH_NUMBERS", 1)
+    assert len(list(reduced_module._batches(problem.intervals, 1))) == problem.intervals
+    one_by_one = reduced.gradient(controls), reduced.hessian(controls)
+    for batched, alone in zip(together, one_by_one):
+        np.testing.assert_allclose(batched, alone, rtol=1e-13, atol=1e-13 * np.abs(alone).max())
+
+
 def test_discrete_duality_pairing_is_constant():
     """⟨p_k, ρ_k⟩ = ⟨P_kᵀ p_{k+1}, ρ_k⟩ = ⟨p_{k+1}, ρ_{k+1}⟩ = J at every k."""
     problem, reduced = small()

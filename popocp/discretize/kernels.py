@@ -111,17 +111,21 @@ class CSR:
         return self.multiply_add(x, np.zeros((self.shape[0], *np.shape(x)[1:])))
 
     def multiply_add(self, x: np.ndarray, out: np.ndarray) -> np.ndarray:
-        """``out += self @ x`` in place (``out`` C-contiguous float64); returns ``out``."""
+        """``out += self @ x`` in place (``out`` C-contiguous float64); returns ``out``.
+
+        ``x`` is ``(n,)`` or ``(n, ...)``: the trailing axes are columns, in C order.
+        """
         rows, cols = self.shape
         x = np.ascontiguousarray(x, dtype=float)
         if x.shape[0] != cols or out.shape != (rows, *x.shape[1:]) or not out.flags.c_contiguous:
             raise ValueError(f"shape mismatch: matrix {self.shape} @ operand {x.shape} into {out.shape}")
         if COMPILED_KERNELS is None:
-            out += self._scipy_view @ x
-        elif x.ndim == 1:
-            COMPILED_KERNELS[0](rows, cols, self.indptr, self.indices, self.data, x, out)
+            out += (self._scipy_view @ x.reshape(cols, -1)).reshape(out.shape) if x.ndim > 2 else self._scipy_view @ x
+        elif x.size == cols:  # one column: the vector kernel is several times faster than a block of one
+            COMPILED_KERNELS[0](rows, cols, self.indptr, self.indices, self.data, x.ravel(), out.ravel())
         else:
-            COMPILED_KERNELS[1](rows, cols, x.shape[1], self.indptr, self.indices, self.data, x.ravel(), out.ravel())
+            columns = x.size // cols
+            COMPILED_KERNELS[1](rows, cols, columns, self.indptr, self.indices, self.data, x.ravel(), out.ravel())
         return out
 
     def scaled(self, factor: float) -> CSR:

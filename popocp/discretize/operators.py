@@ -60,11 +60,16 @@ class Generator:
     ``E_after T(h A) E_before x`` with the exact half-step diffusion ``E = exp((h/2) L)`` (identity
     without noise; :mod:`popocp.discretize.diffusion`). ``x`` is a state vector ``(N*M,)`` or a block
     of columns ``(N*M, k)``.
+
+    A *batch* holds the generators of B control values at once (``switching`` ``(B, P, N, N)``,
+    from :meth:`GeneratorFamily.at` with ``(B, C)`` controls) and acts on ``(N*M, B, ...)`` arrays:
+    slice b of axis 1 by ``A(u_b)``. The sweeps across the intervals of one control run as one
+    batch where they do not depend on each other (the derivatives of every interval's step).
     """
 
     transport: CSR
     scaled_transport: tuple[CSR, ...]  # (h/j) T for j in HORNER
-    switching: np.ndarray  # (P, N, N): F_g(u) of every profile group, or their transposes
+    switching: np.ndarray  # (P, N, N): F_g(u) of every profile group, or their transposes; (B, P, N, N): a batch
     directions: np.ndarray  # (C, P, N, N): G_{c,g}, or their transposes — the derivatives of A in u
     h: float
     profiles: np.ndarray | None = None  # (P, M): d_g at the cells; None: one group with d = 1
@@ -75,8 +80,27 @@ class Generator:
         """Number of discrete states N."""
         return self.switching.shape[-1]
 
+    @property
+    def batched(self) -> bool:
+        """Whether this is a batch of generators (a leading axis B on :attr:`switching`)."""
+        return self.switching.ndim == 4
+
     def mix(self, matrix: np.ndarray, x: np.ndarray) -> np.ndarray:
-        """``Σ_g (matrix[g] ⊗ diag(d_g)) x`` for ``(P, N, N)`` matrices: ``(matrix[0] ⊗ I) x`` if uniform."""
+        """``Σ_g (matrix[g] ⊗ diag(d_g)) x`` for ``(P, N, N)`` matrices: ``(matrix[0] ⊗ I) x`` if uniform.
+
+        For a ``(B, P, N, N)`` batch, ``x`` is ``(N*M, B, ...)`` and slice b is mixed by ``matrix[b]``.
+        """
+        if matrix.ndim == 4:  # one batched product over the slices, laid out (B, N, M*k) for it
+            n_cells, batch = x.shape[0] // self.n_states, x.shape[1]
+            slices = x.reshape(self.n_states, n_cells, batch, -1).transpose(2, 0, 1, 3)  # (B, N, M, k)
+            if self.profiles is None:
+                mixed = np.matmul(matrix[:, 0], slices.reshape(batch, self.n_states, -1))
+            else:
+                mixed = sum(
+                    np.matmul(matrix[:, g], (slices * d[:, None]).reshape(batch, self.n_states, -1))
+                    for g, d in enumerate(self.profiles)
+                )
+            return np.ascontiguousarray(mixed.reshape(slices.shape).transpose(1, 2, 0, 3)).reshape(x.shape)
         if self.profiles is None:
             return (matrix[0] @ x.reshape(self.n_states, -1)).reshape(x.shape)
         blocks = x.reshape(self.n_states, self.profiles.shape[1], -1)
@@ -86,17 +110,14 @@ class Generator:
         return self.transport.multiply_add(x, self.mix(self.switching, x))
 
     def along(self, x: np.ndarray) -> np.ndarray:
-        """``[B_c x]`` for every control: ``(N*M, C)`` for a vector, ``(C, N*M, k)`` for columns."""
+        """``[B_c x]`` for every control, ``(C, *x.shape)``; the ``B_c`` do not depend on u, nor on a batch."""
         n_controls = self.directions.shape[0]
-        columns = 1 if x.ndim == 1 else x.shape[1]
         if self.profiles is None:
-            mixed = np.einsum("cab,bmk->camk", self.directions[:, 0], x.reshape(self.n_states, -1, columns))
+            mixed = np.matmul(self.directions[:, 0], x.reshape(self.n_states, -1))  # (C, N, M*k)
         else:
-            blocks = x.reshape(self.n_states, self.profiles.shape[1], columns)
-            mixed = np.einsum("cgab,gbmk->camk", self.directions, self.profiles[:, None, :, None] * blocks)
-        if x.ndim == 1:
-            return mixed.reshape(n_controls, -1).T
-        return mixed.reshape(n_controls, -1, columns)
+            blocks = x.reshape(1, self.n_states, self.profiles.shape[1], -1) * self.profiles[:, None, :, None]
+            mixed = np.matmul(self.directions, blocks.reshape(blocks.shape[0], self.n_states, -1)).sum(axis=1)
+        return mixed.reshape(n_controls, *x.shape)
 
     def _stage(self, j: int, y: np.ndarray, x: np.ndarray) -> np.ndarray:
         out = self.mix((self.h / HORNER[j]) * self.switching, y)
@@ -180,13 +201,13 @@ class GeneratorFamily:
         )
 
     def at(self, u: np.ndarray, transpose: bool = False) -> Generator:
-        """``A(u)`` and its step (or their transposes) for one control value ``u`` (C,)."""
+        """``A(u)`` and its step (or their transposes) for one control value ``u`` (C,), or a batch ``(B, C)``."""
         switching = self.model.switching_matrix(u)
         if transpose:
             return Generator(
                 self.transport_transpose,
                 self.scaled_transpose,
-                switching.transpose(0, 2, 1),
+                np.swapaxes(switching, -1, -2),
                 self.per_control.transpose(0, 1, 3, 2),
                 self.h,
                 self.profiles,

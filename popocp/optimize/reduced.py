@@ -39,6 +39,7 @@ adjoint sweep.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import cast
@@ -165,6 +166,8 @@ class ReducedProblem:
     def switching_integrals(self, controls: np.ndarray, states: np.ndarray, costates: np.ndarray) -> np.ndarray:
         """``p_{k+1}ᵀ ∂_c P(u_k) ρ_k`` for all k, c: the gradient of J without the control cost.
 
+        The intervals do not depend on each other here, so they run as batches (:func:`_batches`).
+
         Returns
         -------
         numpy.ndarray
@@ -173,15 +176,16 @@ class ReducedProblem:
         operators = self.operators
         n_states = self.discretization.model.n_states
         out = np.empty((self.intervals, operators.n_controls))
-        for k, u in enumerate(controls):
-            a, a_t = operators.at(u), operators.at(u, transpose=True)
+        for batch in _batches(self.intervals, 2 * states.shape[1] * (self.steps + 4)):
+            a, a_t = operators.at(controls[batch]), operators.at(controls[batch], transpose=True)
+            rho, p = _columns(states[batch]), _columns(costates[batch.start + 1 : batch.stop + 1])
             inner: float | np.ndarray = 0.0
-            for x, q in zip(_chain(a, states[k], self.steps), _chain(a_t, costates[k + 1], self.steps)[::-1]):
+            for x, q in zip(_chain(a, rho, self.steps), _chain(a_t, p, self.steps)[::-1]):
                 # qᵀ ∂(E T E) x = (Eᵀ q)ᵀ ∂T (E x): the diffusion does not depend on u
                 inner = inner + _derivative_pairing(
                     a, a_t, a.diffuse_before(x), a_t.diffuse_before(q), self.h, n_states
                 )
-            out[k] = np.tensordot(operators.per_control, inner, axes=([1, 2, 3], [0, 1, 2]))  # B_c = Σ_g G_cg ⊗ D_g
+            out[batch] = np.einsum("cgab,lgab->lc", operators.per_control, inner)  # B_c = Σ_g G_cg ⊗ D_g
         return out
 
     def objective_value(self, controls: np.ndarray) -> float:
@@ -258,12 +262,12 @@ class Point:
         operators = problem.operators
         n_controls = operators.n_controls
         size = problem.intervals * n_controls
-        states, costates = self.states, self.costates
+        states = self.states
         hessian = np.zeros((size, size))
         sensitivities = np.zeros((states.shape[1], size))  # column (k, c): ∂ρ_l/∂u_{k,c}
         rows, cols = np.triu_indices(n_controls)
         objective = problem.objective
-        for l, u in enumerate(controls):  # noqa: E741 (l: the interval, as in the comments' S_l and ρ_l)
+        for l, (u, (firsts, q, second)) in enumerate(zip(controls, self._step_derivatives())):  # noqa: E741 (l: S_l)
             a = operators.at(u)
             done = l * n_controls
             if objective.running and done:  # c_l S_lᵀ ∇²φ S_l; S_l is zero beyond the first l intervals
@@ -272,13 +276,11 @@ class Point:
                 if running is not None:
                     hessian[:done, :done] += _symmetric(earlier.T @ running)
             block = slice(done, done + n_controls)
-            _, firsts, seconds = _rk4_derivatives(a, states[l], problem.steps, second=True)
             diagonal = np.zeros((n_controls, n_controls))
-            diagonal[rows, cols] = costates[l + 1] @ seconds
+            diagonal[rows, cols] = second
             diagonal[cols, rows] = diagonal[rows, cols]
             hessian[block, block] = diagonal
             if done:
-                _, q, _ = _rk4_derivatives(operators.at(u, transpose=True), costates[l + 1], problem.steps)
                 cross = sensitivities[:, :done].T @ q  # (done, C)
                 hessian[:done, block] = cross
                 hessian[block, :done] = cross.T
@@ -296,6 +298,24 @@ class Point:
             hessian += _symmetric(sensitivities.T @ curvature)
         hessian[np.diag_indices(size)] -= problem.objective.control_hessian_diagonal()
         return hessian
+
+    def _step_derivatives(self) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Per interval l, in order: ``∂_c P(u_l) ρ_l`` and ``∂_c P(u_l)ᵀ p_{l+1}`` ``(N*M, C)``, and
+        ``p_{l+1}ᵀ ∂_c ∂_d P(u_l) ρ_l`` for the pairs ``c ≤ d`` of ``numpy.triu_indices``.
+
+        They do not depend on each other, so they are computed in batches of intervals (:func:`_batches`).
+        """
+        problem, controls, states, costates = self.problem, self.controls, self.states, self.costates
+        operators, steps = problem.operators, problem.steps
+        n_controls = operators.n_controls
+        pairs = n_controls * (n_controls + 1) // 2
+        for batch in _batches(problem.intervals, 3 * states.shape[1] * (1 + n_controls + pairs)):
+            ahead = costates[batch.start + 1 : batch.stop + 1]
+            _, firsts, seconds = _rk4_derivatives(operators.at(controls[batch]), _columns(states[batch]), steps, True)
+            _, q, _ = _rk4_derivatives(operators.at(controls[batch], transpose=True), _columns(ahead), steps)
+            diagonal = np.einsum("ln,nlp->lp", ahead, cast("np.ndarray", seconds))
+            for i in range(batch.stop - batch.start):
+                yield firsts[:, i], q[:, i], diagonal[i]
 
 
 class LastPoint:
@@ -323,6 +343,22 @@ def _symmetric(matrix: np.ndarray) -> np.ndarray:
     return symmetric
 
 
+#: Numbers a batch of intervals may hold in one array (:func:`_batches`): 2^16, 512 KiB, about a core's L2 cache.
+BATCH_NUMBERS = 2**16
+
+
+def _batches(intervals: int, numbers_per_interval: int) -> Iterator[slice]:
+    """Consecutive slices of the K intervals of at most :data:`BATCH_NUMBERS` numbers each (at least one interval)."""
+    width = max(1, BATCH_NUMBERS // max(1, numbers_per_interval))
+    for start in range(0, intervals, width):
+        yield slice(start, min(start + width, intervals))
+
+
+def _columns(rows: np.ndarray) -> np.ndarray:
+    """``(B, N*M)`` states of B intervals as the ``(N*M, B)`` columns a batch of generators acts on."""
+    return np.ascontiguousarray(rows.T)
+
+
 def _chain(a: Generator, x: np.ndarray, steps: int) -> list[np.ndarray]:
     """``[x, T x, …, T^{steps−1} x]`` with ``T = T(h a)``: the values at the start of every RK4 step."""
     out = [x]
@@ -334,8 +370,9 @@ def _chain(a: Generator, x: np.ndarray, steps: int) -> list[np.ndarray]:
 def _derivative_pairing(
     a: Generator, a_t: Generator, x: np.ndarray, q: np.ndarray, h: float, n_states: int
 ) -> np.ndarray:
-    """``S`` (P, N, N) with ``qᵀ ∂T x = Σ_gab G[g, a, b] S[g, a, b]`` for every direction ``B = Σ_g G_g ⊗ diag(d_g)``.
+    """``S`` (K, P, N, N) with ``q_kᵀ ∂T x_k = Σ_gab G[g, a, b] S[k, g, a, b]`` for every ``B = Σ_g G_g ⊗ diag(d_g)``.
 
+    ``x`` and ``q`` are ``(N*M, K)``: one column per interval k of the batch ``a``.
     ``T(hA) = Σ_{m≤4} (hA)^m / m!``, so ``∂T = Σ_m h^m/m! Σ_{i+j=m−1} A^j B A^i`` and
     ``qᵀ ∂T x = Σ_{i+j≤3} h^{i+j+1}/(i+j+1)! ((Aᵀ)^j q)ᵀ B (A^i x)``. With ``B = G ⊗ I``
     (a control acts on the states cell by cell), ``vᵀ B w = Σ_ab G[a, b] (V Wᵀ)[a, b]``
@@ -347,18 +384,19 @@ def _derivative_pairing(
         powers.append(a @ powers[-1])
         adjoint_powers.append(a_t @ adjoint_powers[-1])
     coefficient = [h ** (m + 1) / math.factorial(m + 1) for m in range(4)]
-    groups = 1 if a.profiles is None else a.profiles.shape[0]
-    out = np.zeros((groups, n_states, n_states))
+    profiles = np.ones((1, x.shape[0] // n_states)) if a.profiles is None else a.profiles
+    out = np.zeros((x.shape[1], profiles.shape[0], n_states, n_states))
     for i, power in enumerate(powers):
-        weight = cast("np.ndarray", sum(coefficient[i + j] * adjoint_powers[j] for j in range(4 - i))).reshape(
-            n_states, -1
-        )
-        cells = power.reshape(n_states, -1)
-        if a.profiles is None:
-            out[0] += weight @ cells.T
-        else:
-            out += np.einsum("am,gm,bm->gab", weight, a.profiles, cells)
+        weight = cast("np.ndarray", sum(coefficient[i + j] * adjoint_powers[j] for j in range(4 - i)))
+        rows, cells = _state_by_cell(weight, n_states), _state_by_cell(power, n_states)  # (K, N, M)
+        for g, d in enumerate(profiles):
+            out[:, g] += rows @ (cells if a.profiles is None else cells * d).transpose(0, 2, 1)
     return out
+
+
+def _state_by_cell(columns: np.ndarray, n_states: int) -> np.ndarray:
+    """``(N*M, K)`` columns as K contiguous state-by-cell matrices ``(K, N, M)``."""
+    return np.ascontiguousarray(columns.T).reshape(columns.shape[1], n_states, -1)
 
 
 def _rk4_derivatives(
@@ -366,17 +404,17 @@ def _rk4_derivatives(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """``P x`` and its first (and second) derivatives in the controls, ``P = T(h A(u))^n``.
 
-    The derivatives of ``A`` (or of ``Aᵀ`` when ``a`` is a transpose) in the
-    controls are ``a.along``. Returns ``(P x, D, S)`` with ``D[:, c] = ∂_c P x``
-    and ``S[:, j] = ∂_c ∂_d P x`` for the pairs ``c ≤ d`` in ``numpy.triu_indices``
-    order (None unless ``second``). The Horner form of :meth:`Generator.rk4` is
-    differentiated step by step, between the half steps of the diffusion.
+    ``a`` is a batch of B generators (or one) and ``x`` ``(N*M, B)`` (or ``(N*M,)``). The derivatives of
+    ``A`` (or of ``Aᵀ`` when ``a`` is a transpose) in the controls are ``a.along``. Returns
+    ``(P x, D, S)`` with ``D[..., c] = ∂_c P x`` and ``S[..., j] = ∂_c ∂_d P x`` for the pairs
+    ``c ≤ d`` in ``numpy.triu_indices`` order (None unless ``second``), each with the shape of ``x``
+    and one more axis. The Horner form of :meth:`Generator.rk4` is differentiated step by step,
+    between the half steps of the diffusion.
     """
-    n = x.size
     controls = a.directions.shape[0]
     rows, cols = np.triu_indices(controls)
-    first = np.zeros((n, controls))
-    both = np.zeros((n, rows.size)) if second else None
+    first = np.zeros((*x.shape, controls))
+    both = np.zeros((*x.shape, rows.size)) if second else None
     for _ in range(steps):
         if a.diffusion:  # E T(hA) E: the exact diffusion is linear and does not depend on u
             x, first = a.diffuse_before(x), a.diffuse_before(first)
@@ -384,12 +422,11 @@ def _rk4_derivatives(
         z, dz, ddz = x, first, both
         for j in HORNER:
             c = a.h / j
-            b_z = a.along(z)  # (n, C): B_c z
+            b_z = np.moveaxis(a.along(z), 0, -1)  # [..., c]: B_c z
             if second:
-                b_dz = a.along(dz)  # [c, :, d] = B_c dz_d
-                ddz = cast("np.ndarray", both) + c * (
-                    a @ cast("np.ndarray", ddz) + (b_dz[rows, :, cols] + b_dz[cols, :, rows]).T
-                )
+                b_dz = a.along(dz)  # [c, ..., d] = B_c dz_d
+                pairs = np.moveaxis(b_dz[rows, ..., cols] + b_dz[cols, ..., rows], 0, -1)
+                ddz = cast("np.ndarray", both) + c * (a @ cast("np.ndarray", ddz) + pairs)
             dz = first + c * (a @ dz + b_z)
             z = x + c * (a @ z)
         x, first, both = z, dz, ddz
