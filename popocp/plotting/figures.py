@@ -56,6 +56,31 @@ def preload() -> None:
     threading.Thread(target=importlib.import_module, args=("matplotlib.pyplot",), daemon=True).start()
 
 
+#: Margins of :func:`stacked_axes` in inches: (left, right, bottom, top, gap between two axes).
+STACK_MARGINS = (0.85, 0.15, 0.5, 0.35, 0.12)
+
+
+def stacked_axes(rows: int, row_height: float, width: float = 7.0) -> np.ndarray:
+    """A new figure with a column of ``rows`` axes that share x, ``row_height`` inches each.
+
+    The margins are fixed in inches (:data:`STACK_MARGINS`) instead of a layout engine's, which
+    would measure every label on each draw: the figures of a solve are drawn about twice as fast.
+    """
+    import matplotlib.pyplot as plt
+
+    left, right, bottom, top, gap = STACK_MARGINS
+    height = rows * row_height + (rows - 1) * gap + bottom + top
+    figure, axes = plt.subplots(rows, 1, sharex=True, figsize=(width, height), squeeze=False)
+    figure.subplots_adjust(
+        left=left / width,
+        right=1 - right / width,
+        bottom=bottom / height,
+        top=1 - top / height,
+        hspace=gap / row_height,
+    )
+    return axes[:, 0]
+
+
 def states_with_mass(result: Result) -> list[int]:
     """Indices of the states whose density exceeds :data:`EMPTY_DENSITY` (in absolute value) at some time."""
     return [i for i in range(result.rho.shape[0]) if np.max(np.abs(result.rho[i])) > EMPTY_DENSITY]
@@ -63,13 +88,10 @@ def states_with_mass(result: Result) -> list[int]:
 
 def plot_controls(result: Result, axes: Sequence[Axes] | None = None) -> Figure:
     """Step plot of every control against time (Fig. 3)."""
-    import matplotlib.pyplot as plt
 
     controls = result.problem.controls
     if axes is None:
-        _, axes = plt.subplots(
-            len(controls), 1, sharex=True, figsize=(7, 1.6 * len(controls) + 0.6), constrained_layout=True
-        )
+        axes = list(stacked_axes(len(controls), 1.4))
     axes = np.atleast_1d(axes)  # type: ignore[arg-type, assignment]  # an array of Axes from here on
     for i, (ax, control) in enumerate(zip(axes, controls)):
         ax.stairs(result.controls[:, i], result.t, baseline=None, color=f"C{i}")
@@ -105,12 +127,11 @@ def plot_density(result: Result, axes: Sequence[Axes] | np.ndarray | None = None
     """
     if result.problem.dimension == 2:
         return _plot_density_plane(result, axes)
-    import matplotlib.pyplot as plt
 
     names = result.problem.state_names
     shown = states_with_mass(result)
     if axes is None:
-        _, axes = plt.subplots(len(shown), 1, sharex=True, figsize=(7, 2.2 * len(shown) + 0.6), constrained_layout=True)
+        axes = list(stacked_axes(len(shown), 2.0))
     axes = np.atleast_1d(axes)  # type: ignore[arg-type]  # an array of Axes from here on
     fine_x = np.linspace(result.problem.lower, result.problem.upper, 2001)
     for ax, i in zip(axes, shown):
