@@ -102,7 +102,7 @@ class Generator:
                 )
             return np.ascontiguousarray(mixed.reshape(slices.shape).transpose(1, 2, 0, 3)).reshape(x.shape)
         if self.profiles is None:
-            return (matrix[0] @ x.reshape(self.n_states, -1)).reshape(x.shape)
+            return matrix[0].dot(x.reshape(self.n_states, -1)).reshape(x.shape)  # dot: half the call cost of @ here
         blocks = x.reshape(self.n_states, self.profiles.shape[1], -1)
         return np.einsum("gab,gbmk->amk", matrix, self.profiles[:, None, :, None] * blocks).reshape(x.shape)
 
