@@ -232,3 +232,8 @@ def test_cli_workers_and_scheduler_are_checked(tmp_path, capsys):
     assert main([*base, "--workers", "1"]) == 0
     summary = json.loads((tmp_path / "out" / "simulate.json").read_text())
     assert summary["robots"] == 1000 and summary["chunks"] == 1
+    assert "not on Dask" not in capsys.readouterr().out
+    # one chunk runs here even when a scheduler is named, and says so (the address is never contacted)
+    assert main([*base, "--scheduler", "tcp://127.0.0.1:1"]) == 0
+    expected = "1,000 robots are one chunk (at most 1,000,000): they run in this process, not on Dask"
+    assert expected in capsys.readouterr().out

@@ -357,7 +357,8 @@ def simulate(
         plane, a pair ``(bins_x, bins_y)``. Default: the spec's grid.
     workers, scheduler
         Where the chunks run: ``workers`` local Dask worker processes, or the Dask scheduler at the address
-        ``scheduler``. Default: one after the other in this process. A run of one chunk always runs here.
+        ``scheduler``. Default: one after the other in this process. A run of one chunk always runs here
+        (``announce`` says so when workers or a scheduler were asked for).
     chunk
         Most robots of one chunk, from 1 to :data:`~popocp.spec.limits.MAX_ROBOTS` (default
         :data:`CHUNK_ROBOTS`).
@@ -394,6 +395,8 @@ def simulate(
     motion = robot_motion(problem, dt, robots)
     edges = _bin_edges(problem, bins)
     if len(sizes) == 1:
+        if announce is not None and (scheduler is not None or (workers or 1) > 1):
+            announce(f"{robots:,} robots are one chunk (at most {chunk:,}): they run in this process, not on Dask")
         total = _run_chunk(problem, controls, robots, seed, motion, edges, keep=True)
     else:
         total = _run_chunks(
