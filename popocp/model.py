@@ -153,7 +153,8 @@ class PopulationModel:
         ``(B, P, N, N)``, one set per row.
         """
         constant, per_control = self.switching_matrices
-        return constant + np.tensordot(np.asarray(u, dtype=float), per_control, axes=1)
+        u = np.asarray(u, dtype=float)
+        return constant + u.dot(per_control.reshape(u.shape[-1], -1)).reshape(*u.shape[:-1], *constant.shape)
 
     def exit_rates(self) -> np.ndarray:
         """``(P, N)``: per profile group, the largest total rate out of each state over the control box."""

@@ -90,12 +90,13 @@ class ReducedSpace:
             return [-point.J_eps, -point.gradient.reshape(-1, 1)]
 
         grad_f = _NumpyFunction("grad_f", [x_sp, empty], [scalar, x_sp], value_and_gradient)
-        hess_lag = _NumpyFunction(
-            "hess_lag",
-            [x_sp, empty, scalar, empty],
-            [ca.Sparsity.upper(n)],
-            lambda x, p, lam_f, lam_g: [ca.triu(ca.DM(-lam_f.item() * at(x).hessian()))],
-        )
+        triangle = ca.Sparsity.upper(n)
+        stored = np.tril_indices(n)  # of Hᵀ, row by row: H's upper triangle column by column, as CasADi stores it
+
+        def hessian(x: np.ndarray, p: np.ndarray, lam_f: np.ndarray, lam_g: np.ndarray) -> list[Any]:
+            return [ca.DM(triangle, -lam_f.item() * at(x).hessian().T[stored])]
+
+        hess_lag = _NumpyFunction("hess_lag", [x_sp, empty, scalar, empty], [triangle], hessian)
         x = ca.MX.sym("u", n)
         nlp_options = {**solver.options(options, verbose), "grad_f": grad_f, "hess_lag": hess_lag}
         nlpsol = make_solver("popocp_reduced", solver, {"x": x, "f": objective(x)}, nlp_options)
