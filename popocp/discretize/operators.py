@@ -90,6 +90,8 @@ class Generator:
 
         For a ``(B, P, N, N)`` batch, ``x`` is ``(N*M, B, ...)`` and slice b is mixed by ``matrix[b]``.
         """
+        if matrix.ndim == 4 and matrix.shape[0] == 1:  # a batch of one: no slices to lay out
+            return self.mix(matrix[0], x)
         if matrix.ndim == 4:  # one batched product over the slices, laid out (B, N, M*k) for it
             n_cells, batch = x.shape[0] // self.n_states, x.shape[1]
             slices = x.reshape(self.n_states, n_cells, batch, -1).transpose(2, 0, 1, 3)  # (B, N, M, k)
