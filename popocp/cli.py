@@ -375,16 +375,22 @@ def _check(args) -> int:
     return 0 if report.ok else 1
 
 
+def _check_parallel(args) -> None:
+    """Refuse bad ``--workers``/``--scheduler`` before anything is loaded (the defaults need no check)."""
+    from popocp.studies.executor import check_workers
+
+    if args.workers is not None or args.scheduler is not None:
+        check_workers(args.workers, args.scheduler)
+
+
 def _simulate(args) -> int:
     from popocp.analysis.agents import check_arguments, simulate
     from popocp.io import write_json
     from popocp.plotting.figures import save_figure
-    from popocp.studies.executor import check_workers
 
     if args.robots < 2:
         raise SpecError(f"--robots must be at least 2 (got {args.robots})", source="command line")
-    if args.workers is not None or args.scheduler is not None:
-        check_workers(args.workers, args.scheduler)
+    _check_parallel(args)
     problem, controls, _, _, directory = _controlled_source(args, "simulate")
     try:
         check_arguments(problem, args.robots, args.seed, args.dt)
@@ -436,9 +442,8 @@ def _convergence(args) -> int:
 
 def _closed_loop(args) -> int:
     from popocp.control.receding_horizon import closed_loop
-    from popocp.studies.executor import check_workers
 
-    check_workers(1 if args.workers is None and args.scheduler is None else args.workers, args.scheduler)
+    _check_parallel(args)
     problem = _load(args)
     directory = output_directory(args.output, Path("runs") / f"{problem.name}-closed-loop")
     study = closed_loop(

@@ -960,33 +960,23 @@ class _TermEstimates:
         """
         running_plugin, final_plugin = self.plugins(counts, robots)
         objective = fine.objective
-        weights = [t for t in objective.running if t.linear]
-        targets = [t for t in objective.running if not t.linear]
         rows = []
         if self.weights:
-            pde = sum(
-                c * sum(t.value(rho) for t in weights)
-                for c, rho in zip(objective.time_weights(self.problem.intervals), fine_states)
-            )
             rows.append(
                 {
                     "term": "running.weight",
                     "robots": cast("_Moments", per_robot).mean,  # given with running weights
                     "standard_error": cast("_Moments", per_robot).standard_error,
-                    "pde_fine": float(pde),
+                    "pde_fine": objective.running_value(fine_states, linear=True),
                 }
             )
         if self.running_targets:
-            pde = sum(
-                c * sum(t.value(rho) for t in targets)
-                for c, rho in zip(objective.time_weights(self.problem.intervals), fine_states)
-            )
             rows.append(
                 {
                     "term": "running.target",
                     "robots": float(running_plugin),
                     "standard_error": None,
-                    "pde_fine": float(pde),
+                    "pde_fine": objective.running_value(fine_states, linear=False),
                 }
             )
         if self.terminal_targets:

@@ -379,10 +379,14 @@ class DiscreteObjective:
         weights[[0, -1]] *= 0.5
         return weights
 
-    def running_value(self, states: np.ndarray) -> float:
-        """``Σ_k c_k Σ_terms φ(ρ_k)`` for the states ``(K + 1, N*M)`` at the boundaries."""
+    def running_value(self, states: np.ndarray, linear: bool | None = None) -> float:
+        """``Σ_k c_k Σ_terms φ(ρ_k)`` for the states ``(K + 1, N*M)`` at the boundaries.
+
+        ``linear``: only the linear terms (weights, True) or only the others (targets, False); None: all.
+        """
+        terms = [t for t in self.running if linear is None or t.linear == linear]
         weights = self.time_weights(states.shape[0] - 1)
-        return float(sum(c * sum(t.value(rho) for t in self.running) for c, rho in zip(weights, states)))
+        return float(sum(c * sum(t.value(rho) for t in terms) for c, rho in zip(weights, states)))
 
     def running_integrand(self, states: np.ndarray, horizon: float) -> np.ndarray:
         """``(1/T) Σ_terms φ(ρ)`` at every row of ``states``: the running terms' share of the Hamiltonian."""
