@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import signal
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -92,3 +95,18 @@ def plane_problem(**changes) -> popocp.Problem:
     }
     data.update(changes)
     return popocp.build_problem(data, "plane.yaml")
+
+
+@contextlib.contextmanager
+def interactive_sigint() -> Iterator[None]:
+    """Start the children of the block with Ctrl-C handled as in a terminal, whatever this process inherited.
+
+    A shell starts background jobs (``cmd &``) with SIGINT ignored, and children inherit an ignored
+    signal, so the Ctrl-C tests of a suite run in the background would see their child ignore it.
+    A caught signal is reset to its default in a child, so catching it here for the block is enough.
+    """
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)

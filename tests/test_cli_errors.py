@@ -22,6 +22,8 @@ import yaml
 from popocp import SpecWarning, cli
 from popocp.io import write_controls_csv
 
+from .conftest import interactive_sigint
+
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "problems" / "milutinovic_lima_2006.yaml"
 PAPER_TEXT = PAPER.read_text()
@@ -226,27 +228,28 @@ def test_ctrl_c_during_ipopt_stops_the_run_with_exit_130(tmp_path):
     """CasADi caught the KeyboardInterrupt inside Ipopt: the start failed, the others ran, and the exit was 0."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
     out = tmp_path / "r"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "popocp.cli",
-            "solve",
-            str(PAPER),
-            "-o",
-            str(out),
-            "--no-figures",
-            "--set",
-            "discretization.cells=800",
-            "--set",
-            "transcription.presolve=none",
-        ],
-        cwd=tmp_path,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    with interactive_sigint():  # Ctrl-C as in a terminal, even when the suite runs in the background
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "popocp.cli",
+                "solve",
+                str(PAPER),
+                "-o",
+                str(out),
+                "--no-figures",
+                "--set",
+                "discretization.cells=800",
+                "--set",
+                "transcription.presolve=none",
+            ],
+            cwd=tmp_path,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
     try:
         for line in proc.stdout:
             if line.startswith("popocp: start 'spec guess'"):  # Ipopt starts right after this line
