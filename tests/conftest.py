@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-import contextlib
 import copy
+import os
 import signal
-from collections.abc import Iterator
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -97,16 +98,24 @@ def plane_problem(**changes) -> popocp.Problem:
     return popocp.build_problem(data, "plane.yaml")
 
 
-@contextlib.contextmanager
-def interactive_sigint() -> Iterator[None]:
-    """Start the children of the block with Ctrl-C handled as in a terminal, whatever this process inherited.
+def start_interruptible(arguments: list[str], cwd: Path | None = None) -> subprocess.Popen[str]:
+    """``popocp ARGUMENTS`` in a child process that a test will interrupt, its output on text pipes.
 
-    A shell starts background jobs (``cmd &``) with SIGINT ignored, and children inherit an ignored
-    signal, so the Ctrl-C tests of a suite run in the background would see their child ignore it.
-    A caught signal is reset to its default in a child, so catching it here for the block is enough.
+    The child handles Ctrl-C as in a terminal, whatever this process inherited: a shell starts
+    background jobs (``cmd &``) with SIGINT ignored, and children inherit an ignored signal, so a
+    suite run in the background would see its child ignore the test's Ctrl-C. A caught signal is
+    reset to its default in a child, so SIGINT is caught here while the child starts.
     """
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        yield
+        return subprocess.Popen(
+            [sys.executable, "-m", "popocp.cli", *arguments],
+            cwd=cwd,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
     finally:
         signal.signal(signal.SIGINT, previous)

@@ -22,7 +22,7 @@ import yaml
 from popocp import SpecWarning, cli
 from popocp.io import write_controls_csv
 
-from .conftest import interactive_sigint
+from .conftest import start_interruptible
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "problems" / "milutinovic_lima_2006.yaml"
@@ -226,30 +226,9 @@ def test_controls_outside_their_bounds_are_refused_with_the_line(tmp_path, capsy
 
 def test_ctrl_c_during_ipopt_stops_the_run_with_exit_130(tmp_path):
     """CasADi caught the KeyboardInterrupt inside Ipopt: the start failed, the others ran, and the exit was 0."""
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
     out = tmp_path / "r"
-    with interactive_sigint():  # Ctrl-C as in a terminal, even when the suite runs in the background
-        proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "popocp.cli",
-                "solve",
-                str(PAPER),
-                "-o",
-                str(out),
-                "--no-figures",
-                "--set",
-                "discretization.cells=800",
-                "--set",
-                "transcription.presolve=none",
-            ],
-            cwd=tmp_path,
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
+    settings = ["--set", "discretization.cells=800", "--set", "transcription.presolve=none"]
+    proc = start_interruptible(["solve", str(PAPER), "-o", str(out), "--no-figures", *settings], cwd=tmp_path)
     try:
         for line in proc.stdout:
             if line.startswith("popocp: start 'spec guess'"):  # Ipopt starts right after this line

@@ -19,7 +19,7 @@ from popocp.cli import main
 from popocp.errors import SpecError
 from popocp.studies.cases import combine, parse_variation
 
-from .conftest import PAPER_SPEC, interactive_sigint
+from .conftest import PAPER_SPEC, start_interruptible
 
 distributed = pytest.importorskip("distributed")
 
@@ -325,30 +325,9 @@ def test_killing_a_worker_mid_sweep_loses_no_finished_case(tmp_path, cluster):
 
 
 def test_ctrl_c_stops_the_sweep_with_exit_130_and_says_interrupted(tmp_path):
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
     out = tmp_path / "s"
-    with interactive_sigint():  # Ctrl-C as in a terminal, even when the suite runs in the background
-        proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "popocp.cli",
-                "sweep",
-                str(PAPER_SPEC),
-                *SMALL,
-                "--no-figures",
-                "--vary",
-                "epsilon=1e-5:1e-1:40:log",
-                "--workers",
-                "1",
-                "-o",
-                str(out),
-            ],
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
+    variation = ["--vary", "epsilon=1e-5:1e-1:40:log", "--workers", "1"]
+    proc = start_interruptible(["sweep", str(PAPER_SPEC), *SMALL, "--no-figures", *variation, "-o", str(out)])
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
