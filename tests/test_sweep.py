@@ -271,17 +271,33 @@ def test_on_an_existing_scheduler_the_numbers_equal_the_serial_run(capsys, tmp_p
     assert len({r["J_mc"] for r in serial}) == 4  # each case its own robots: a seed keyed by the case
 
 
-def test_a_local_cluster_runs_its_workers_without_dask_malloc_trimming_and_profiler():
-    """Dask's MALLOC_TRIM_THRESHOLD_=65536 made a solve 2.3x slower; the local cluster's workers start without it."""
-    import dask
+def test_a_local_cluster_runs_its_workers_without_dask_malloc_trimming_and_profiler_and_preloaded():
+    """Dask's MALLOC_TRIM_THRESHOLD_=65536 made a solve 2.3x slower; the local cluster's workers start without it,
+    without the profiler, with one thread, and (forked from the fork server) with the solve stack imported.
 
-    from popocp.studies.executor import Executor
-
-    with Executor(workers=2) as executor:
-        found = dict(executor.map(os.getenv, ["MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS"]))
-        profiling = [value for _, value in executor.map(dask.config.get, ["distributed.worker.profile.enabled"] * 2)]
-    assert found == {0: os.environ.get("MALLOC_TRIM_THRESHOLD_"), 1: "1"}
+    In a fresh process: a Dask cluster of Dask's defaults, as the ``cluster`` fixture, sets the variable in the
+    process that starts it, and a fork server started after that would inherit it.
+    """
+    script = (
+        "import json, sys\n"
+        "import dask\n"
+        "from popocp.studies.executor import Executor, WORKER_PRELOAD\n"
+        "with Executor(workers=2) as executor:\n"
+        "    env = dict(executor.map(__import__('os').getenv, ['MALLOC_TRIM_THRESHOLD_', 'OMP_NUM_THREADS']))\n"
+        "    profiling = [v for _, v in executor.map(dask.config.get, ['distributed.worker.profile.enabled'] * 2)]\n"
+        "    loaded = [v for _, v in executor.map(lambda name: name in sys.modules, WORKER_PRELOAD)]\n"
+        "print(json.dumps([env, profiling, loaded]))\n"
+    )
+    environment = {k: v for k, v in os.environ.items() if k not in ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS")}
+    proc = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=False, env=environment
+    )
+    assert proc.returncode == 0, proc.stderr
+    env, profiling, loaded = json.loads(proc.stdout.splitlines()[-1])
+    assert env == {"0": None, "1": "1"}
     assert profiling == [False, False]
+    fork_server = "forkserver" in __import__("multiprocessing").get_all_start_methods()
+    assert loaded == [fork_server] * len(loaded)
 
 
 def test_killing_a_worker_mid_sweep_loses_no_finished_case(tmp_path, cluster):

@@ -19,7 +19,12 @@ Some of Dask's defaults slow popocp's solves, and a local cluster runs without t
 - the statistical profiler (``distributed.worker.profile.enabled``) samples every Python stack each 10 ms, which
   took the GIL often enough to make a solve 1.5-2x slower;
 - the event loops' 20 ms tick, the 0.5 s system monitor and the 0.1 s memory monitor wake every worker and the
-  scheduler often; on two cores their CPU time is taken from the solves, so they tick once a second here.
+  scheduler often; on two cores their CPU time is taken from the solves, so they tick once a second here;
+- each worker process is *spawned*: a fresh interpreter that imports Dask, and then, with its first task,
+  popocp's solve stack, CasADi and matplotlib, about 1.5 s before its first solve. Where the system has one
+  (Linux, macOS), a local cluster's workers are instead forked from multiprocessing's *fork server*, which
+  imports :data:`WORKER_PRELOAD` once, while this process starts the scheduler. The fork server is a
+  single-threaded process, so forking from it is safe, and each worker starts with those modules loaded.
 
 Start remote workers without ``MALLOC_TRIM_THRESHOLD_`` and without the profiler, for example with
 ``distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_: null`` and ``distributed.worker.profile.enabled:
@@ -40,6 +45,7 @@ Dask is an optional extra: ``pip install 'popocp[dask]'``.
 from __future__ import annotations
 
 import logging
+import multiprocessing
 import os
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
@@ -62,6 +68,30 @@ LOCAL_WORKER_CONFIG: dict[str, Any] = {
     "distributed.admin.system-monitor.interval": "1s",
     "distributed.worker.memory.monitor-interval": "1s",
 }
+
+#: What a local cluster's fork server imports before it forks the first worker (module docstring): Dask, the
+#: solve stack with CasADi (imported lazily elsewhere), and the figures a case draws.
+WORKER_PRELOAD = ("distributed", "casadi", "popocp.optimize.solve", "popocp.studies.sweep", "matplotlib.pyplot")
+
+
+def start_fork_server() -> bool:
+    """Start multiprocessing's fork server with :data:`WORKER_PRELOAD`, if the system has one and it is not running.
+
+    It returns at once; the server imports the modules in its own process. A server that already runs (started
+    earlier in this process) is kept, with what it imported.
+
+    Returns
+    -------
+    bool
+        Whether local workers can be forked from it (False on systems without ``forkserver``, e.g. Windows).
+    """
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return False
+    from multiprocessing import forkserver
+
+    forkserver.set_forkserver_preload(list(WORKER_PRELOAD))
+    forkserver.ensure_running()
+    return True
 
 
 @dataclass(frozen=True)
@@ -172,10 +202,13 @@ class Executor:
             return self
         os.environ.setdefault("OMP_NUM_THREADS", "1")  # the local workers inherit it: one thread per solve
         os.environ.setdefault("MPLBACKEND", "Agg")
+        config = dict(LOCAL_WORKER_CONFIG)
+        if self.scheduler is None and start_fork_server():  # first: it imports while Dask is imported here
+            config["distributed.worker.multiprocessing-method"] = "forkserver"
         import dask
         from distributed import Client, LocalCluster
 
-        self._config = dask.config.set(LOCAL_WORKER_CONFIG)
+        self._config = dask.config.set(config)
         self._config.__enter__()
 
         try:
