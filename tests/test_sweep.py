@@ -143,13 +143,69 @@ def test_a_product_and_a_zip_on_two_workers_match_the_solves_one_by_one(capsys, 
     assert zipped[0]["id"] == found[0]["id"]
 
 
+#: Three starts per case: the spec's guess, a random one, and (from the better) two shifted ones.
+SEVERAL_STARTS = ("--set", "multistart.shifts=[-3, 3]", "--set", "multistart.random=1")
+
+
+def starts_of(directory: Path, row: dict) -> list[tuple]:
+    summary = json.loads((directory / row["directory"] / "summary.json").read_text())
+    return [(s["label"], s["J"], s["J_eps"], s["status"], s["iterations"]) for s in summary["starts"]]
+
+
+def test_on_two_workers_the_starts_of_a_case_are_tasks_of_their_own_with_the_numbers_of_one_process(capsys, tmp_path):
+    arguments = (*SEVERAL_STARTS, "--vary", "epsilon=1e-4,1e-2")
+    code, out, _ = sweep_cli(capsys, *arguments, "--workers", 2, "-o", tmp_path / "split")
+    assert code == 0, out
+    code, out, _ = sweep_cli(capsys, *arguments, "--workers", 1, "-o", tmp_path / "serial")
+    assert code == 0, out
+    split, serial = rows(tmp_path / "split"), rows(tmp_path / "serial")
+    assert [numbers(r) for r in split] == [numbers(r) for r in serial]
+    for a, b in zip(split, serial):
+        assert starts_of(tmp_path / "split", a) == starts_of(tmp_path / "serial", b)
+        assert len(starts_of(tmp_path / "split", a)) == 4
+        controls = "controls.csv"
+        assert (tmp_path / "split" / a["directory"] / controls).read_bytes() == (
+            tmp_path / "serial" / b["directory"] / controls
+        ).read_bytes()
+        assert a["wall_time_s"] > 0
+
+
+def test_a_case_plan_run_in_this_process_gives_the_result_of_solve():
+    """The tasks of a split case (first guesses, shifted guesses, the Result) rebuild what solve() makes."""
+    from popocp.studies.executor import Executor
+    from popocp.studies.tasks import CaseOutcome, CasePlan
+
+    problem = popocp.load(PAPER_SPEC, [*SMALL[1::2], *SEVERAL_STARTS[1::2]])
+    task = {"data": problem.data, "source": problem.source, "method": "direct", "robots": 0, "seed": None}
+    plan = CasePlan(problem, {**task, "figures": False}, split=True)
+    outcomes, submitted = [], 0
+    with Executor(workers=1) as executor, executor.queue(1) as queue:
+        slots = {}
+        for slot, (function, argument) in plan.tasks():
+            slots[queue.submit(function, argument)] = slot
+        for number, value in queue:
+            more, outcome = plan.take(slots.pop(number), value)
+            for slot, (function, argument) in more:
+                slots[queue.submit(function, argument)] = slot
+            submitted += len(more)
+            outcomes += [outcome] if outcome is not None else []
+    assert submitted == 2 + 1  # two shifted starts once the first two are in, then the Result
+    (outcome,) = outcomes
+    assert isinstance(outcome, CaseOutcome)
+    alone = popocp.solve(problem)
+    summary = json.loads(outcome.files["summary.json"])
+    assert [(s["label"], s["J_eps"]) for s in summary["starts"]] == [(s.label, s.J_eps) for s in alone.starts]
+    assert (summary["J"], summary["J_fine"]) == (alone.J, alone.J_fine)
+    assert summary["winning_start"] == alone.starts[alone.winner].label
+
+
 # --- robust like a batch system ------------------------------------------------------------------------------
 
 
-def test_a_failing_case_is_a_row_with_its_message_and_the_exit_code_is_1(capsys, tmp_path):
-    code, out, _ = sweep_cli(
-        capsys, "--vary", "solver.ipopt={max_iter: 200},{bogus_option: 1},{max_iter: 1}", "--workers", 2, "-o", tmp_path
-    )
+@pytest.mark.parametrize("starts", [(), SEVERAL_STARTS], ids=["one start", "several starts"])
+def test_a_failing_case_is_a_row_with_its_message_and_the_exit_code_is_1(capsys, tmp_path, starts):
+    variation = "solver.ipopt={max_iter: 200},{bogus_option: 1},{max_iter: 1}"
+    code, out, _ = sweep_cli(capsys, *starts, "--vary", variation, "--workers", 2, "-o", tmp_path)
     assert code == 1
     good, bad, rejected = rows(tmp_path)
     assert good["status"] == "Solve_Succeeded" and good["success"] and (tmp_path / good["directory"]).is_dir()

@@ -272,6 +272,8 @@ def solve(
     """Solve a problem by the direct or the indirect method, from one or several starts.
 
     A ``horizon: stationary`` problem goes to :func:`solve_stationary` (``transcription`` does not apply).
+    The starts are :func:`first_guesses`, then :func:`shifted_guesses` of the best of them, each solved by
+    a :class:`StartSolver`, which also makes the Result of the best.
 
     Parameters
     ----------
@@ -306,63 +308,112 @@ def solve(
     if problem.stationary:
         return solve_stationary(problem, method, guess=guess, multistart=multistart, verbose=verbose, announce=announce)
     clock = time.perf_counter()
-    reduced = reduced_problem(problem)
-    run_solver, name = _solver(problem, method, transcription, verbose)
-    guesses = [("given guess", np.asarray(guess, dtype=float))] if guess is not None else starting_guesses(problem)
-    guesses = guesses if multistart else guesses[:1]
+    solver = StartSolver(problem, method, transcription=transcription, verbose=verbose, announce=announce)
     starts: list[Start] = []
-
-    def run(label: str, start: np.ndarray) -> None:
-        if announce:
-            announce(
-                f"start '{label}' ({method}/{name}, {problem.discretization.label} cells, "
-                f"{problem.discretization.scheme})"
-            )
-        solution = run_solver(reduced, start)
-        point = reduced.at(solution.controls)
-        starts.append(Start(label, point.J, point.J_eps, solution))
-
     try:
         with _interruptible() as interrupted:
-            for label, start in guesses:
-                run(label, start)
+            for label, start in first_guesses(problem, guess, multistart):
+                starts.append(solver.run(label, start))
                 interrupted()
-            first_best = _best(starts).solution.controls
-            model = problem.model
-            for shift in problem.multistart.shifts if multistart else ():
-                run(
-                    f"best shifted by {shift:+d} intervals",
-                    shifted(first_best, shift, model.control_lower, model.control_upper),
-                )
+            for label, start in shifted_guesses(problem, starts, multistart):
+                starts.append(solver.run(label, start))
                 interrupted()
     except SpecError as error:  # e.g. the NLP solver rejected an option: name the spec it came from
         if error.source != "<spec>":
             raise
         raise SpecError(error.reason, source=problem.source, path=error.path) from None
-    winner = _best(starts)
-    controls = winner.solution.controls
-    evaluation = _evaluation(problem, reduced, controls)
-    J_fine, fine_cells = fine_value(problem, controls)
-    disc = reduced.discretization
-    return _result(
-        problem,
-        disc,
-        method,
-        name,
-        name,
-        starts,
-        winner,
-        clock,
-        t=np.linspace(0.0, problem.horizon, problem.intervals + 1),
-        rho=evaluation.states.reshape(-1, problem.model.n_states, disc.grid.size).transpose(1, 0, 2),
-        J=evaluation.J,
-        J_eps=evaluation.J_eps,
-        J_fine=J_fine,
-        fine_cells=fine_cells,
-        mass_out=evaluation.mass_out,
-        min_density=evaluation.min_density,
-        steps_per_interval=reduced.steps,
-    )
+    return solver.result(starts, clock)
+
+
+def first_guesses(
+    problem: Problem, guess: np.ndarray | None = None, multistart: bool = True
+) -> list[tuple[str, np.ndarray]]:
+    """The starts that do not depend on others: ``guess`` if given, else :func:`starting_guesses` (the first only
+    without ``multistart``); ``(label, (K, C) controls)`` each."""
+    if guess is not None:
+        return [("given guess", np.asarray(guess, dtype=float))]
+    guesses = starting_guesses(problem)
+    return guesses if multistart else guesses[:1]
+
+
+def shifted_guesses(problem: Problem, starts: list[Start], multistart: bool = True) -> list[tuple[str, np.ndarray]]:
+    """The spec's ``multistart.shifts``: the best of ``starts`` (the first guesses) moved by each (:func:`shifted`)."""
+    if not multistart or not problem.multistart.shifts:
+        return []
+    best, model = _best(starts).solution.controls, problem.model
+    return [
+        (f"best shifted by {shift:+d} intervals", shifted(best, shift, model.control_lower, model.control_upper))
+        for shift in problem.multistart.shifts
+    ]
+
+
+class StartSolver:
+    """Solves the starts of a (time-dependent) problem one at a time, and makes the Result of the best.
+
+    :func:`solve` runs every start on one; a sweep on a cluster runs each start as a task of its own, on a
+    StartSolver built in the worker, and the Result in one more (:mod:`popocp.studies.tasks`). The numbers
+    are the same either way: a start depends only on the problem and its initial controls.
+
+    Parameters
+    ----------
+    problem, method, transcription, verbose, announce
+        As :func:`solve`.
+    """
+
+    def __init__(
+        self,
+        problem: Problem,
+        method: str = "direct",
+        *,
+        transcription: str | type[Transcription] | None = None,
+        verbose: bool = False,
+        announce: Callable[[str], None] | None = None,
+    ):
+        self.problem, self.method, self.announce = problem, method, announce
+        self.reduced = reduced_problem(problem)
+        self._run, self.name = _solver(problem, method, transcription, verbose)
+
+    def run(self, label: str, start: np.ndarray) -> Start:
+        """Solve from ``start`` ``(K, C)``; the :class:`Start` with its Solution and its J and J^ε."""
+        if self.announce:
+            self.announce(
+                f"start '{label}' ({self.method}/{self.name}, {self.problem.discretization.label} cells, "
+                f"{self.problem.discretization.scheme})"
+            )
+        solution = self._run(self.reduced, start)
+        point = self.reduced.at(solution.controls)
+        return Start(label, point.J, point.J_eps, solution)
+
+    def result(self, starts: list[Start], clock: float) -> Result:
+        """The Result of the best of ``starts`` (in the order they were made): its densities, J, J_fine, audits.
+
+        ``clock`` is the ``time.perf_counter()`` reading the Result's wall time counts from.
+        """
+        problem, reduced = self.problem, self.reduced
+        winner = _best(starts)
+        controls = winner.solution.controls
+        evaluation = _evaluation(problem, reduced, controls)
+        J_fine, fine_cells = fine_value(problem, controls)
+        disc = reduced.discretization
+        return _result(
+            problem,
+            disc,
+            self.method,
+            self.name,
+            self.name,
+            starts,
+            winner,
+            clock,
+            t=np.linspace(0.0, problem.horizon, problem.intervals + 1),
+            rho=evaluation.states.reshape(-1, problem.model.n_states, disc.grid.size).transpose(1, 0, 2),
+            J=evaluation.J,
+            J_eps=evaluation.J_eps,
+            J_fine=J_fine,
+            fine_cells=fine_cells,
+            mass_out=evaluation.mass_out,
+            min_density=evaluation.min_density,
+            steps_per_interval=reduced.steps,
+        )
 
 
 def _result(
@@ -445,13 +496,9 @@ def solve_stationary(
         )
     clock = time.perf_counter()
     stationary = stationary_problem(problem)
-    guesses = (
-        [("given guess", np.asarray(guess, dtype=float).reshape(1, -1))]
-        if guess is not None
-        else starting_guesses(problem)
-    )
+    given = None if guess is None else np.asarray(guess, dtype=float).reshape(1, -1)
     starts: list[Start] = []
-    for label, start in guesses if multistart else guesses[:1]:
+    for label, start in first_guesses(problem, given, multistart):
         if announce:
             announce(
                 f"start '{label}' (stationary/{nlp.label}, {problem.discretization.label} cells, "

@@ -47,7 +47,8 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, Self
 
@@ -271,36 +272,101 @@ class Executor:
         In this process the tasks run in order; on Dask in any order. With ``progress``, a progress bar
         (tqdm) with that label is shown on a terminal's standard error.
         """
+        with self.queue(len(items), progress=progress) as queue:
+            for item in items:
+                queue.submit(function, item)
+            for index, value in queue:
+                queue.advance()
+                yield index, value
+
+    def queue(self, total: int, *, progress: str | None = None) -> TaskQueue:
+        """A :class:`TaskQueue` on this executor, for tasks that are submitted as earlier ones finish.
+
+        ``total`` is the length of the progress bar (shown with ``progress``), which :meth:`TaskQueue.advance`
+        moves: a unit of work may take several tasks.
+        """
+        if self.parallel and self._client is None:
+            raise RuntimeError("Executor.queue runs on Dask only inside 'with Executor(...)'")
+        return TaskQueue(self._client, total, progress)
+
+
+class TaskQueue:
+    """Tasks that may depend on the values of earlier ones: submit some, and submit more as they finish.
+
+    Use it as a context manager (from :meth:`Executor.queue`); on exit the tasks still pending are cancelled.
+    Iterating yields ``(number, value)`` as tasks finish (number: the order of :meth:`submit`), until none
+    is pending, including those submitted meanwhile. ``value`` is a :class:`TaskError` where the task raised.
+    In this process each task runs, in order, when the iteration reaches it; on Dask as workers free up.
+
+    Examples
+    --------
+    >>> with Executor(workers=1) as executor, executor.queue(2) as queue:
+    ...     first = queue.submit(abs, -3)
+    ...     values = {}
+    ...     for number, value in queue:
+    ...         values[number] = value
+    ...         if number == first:
+    ...             _ = queue.submit(abs, -value - 1)
+    >>> values
+    {0: 3, 1: 4}
+    """
+
+    def __init__(self, client: Any, total: int, progress: str | None):
         from tqdm import tqdm
 
-        bar = tqdm(total=len(items), desc=progress, unit="task", disable=None if progress else True, leave=False)
-        try:
-            for index, value in self._run(function, items):
-                bar.update()
-                yield index, value
-        finally:
-            bar.close()
+        self._client = client
+        self._bar = tqdm(total=total, desc=progress, unit="task", disable=None if progress else True, leave=False)
+        self._waiting: deque[tuple[int, Callable[[Any], Any], Any]] = deque()  # in this process
+        self._futures: dict[str, tuple[int, Any]] = {}  # on Dask: key → (number, future)
+        self._finished: Any = None
+        self._submitted = 0
 
-    def _run(self, function: Callable[[Any], Any], items: Sequence[Any]) -> Iterable[tuple[int, Any]]:
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._futures:
+            self._client.cancel([future for _, future in self._futures.values()])
+        self._futures.clear()
+        self._waiting.clear()
+        self._bar.close()
+
+    def submit(self, function: Callable[[Any], Any], item: Any) -> int:
+        """Queue ``function(item)``; returns its number, the one iteration yields with its value."""
+        number, self._submitted = self._submitted, self._submitted + 1
         if self._client is None:
-            if self.parallel:
-                raise RuntimeError("Executor.map runs on Dask only inside 'with Executor(...)'")
-            for index, item in enumerate(items):
-                yield index, _guarded(function, item)
-            return
-        from distributed import KilledWorker, as_completed
+            self._waiting.append((number, function, item))
+            return number
+        from distributed import as_completed
 
-        futures = [self._client.submit(_guarded, function, item, pure=False) for item in items]
-        position = {future.key: index for index, future in enumerate(futures)}
-        try:
-            for future in as_completed(futures):
-                try:
-                    value = future.result()
-                except KilledWorker as error:  # its workers died more often than the scheduler allows
-                    value = TaskError("KilledWorker", str(error).splitlines()[0])
-                yield position[future.key], value
-        finally:
-            self._client.cancel(futures)
+        future = self._client.submit(_guarded, function, item, pure=False)
+        self._futures[future.key] = (number, future)
+        if self._finished is None:
+            self._finished = as_completed([future])
+        else:
+            self._finished.add(future)
+        return number
+
+    def advance(self) -> None:
+        """Move the progress bar by one unit of work."""
+        self._bar.update()
+
+    def __iter__(self) -> Iterator[tuple[int, Any]]:
+        if self._client is None:
+            while self._waiting:
+                number, function, item = self._waiting.popleft()
+                yield number, _guarded(function, item)
+            return
+        from distributed import KilledWorker
+
+        while self._finished is not None and not self._finished.is_empty():
+            future = next(self._finished)
+            number, _ = self._futures.pop(future.key)
+            try:
+                value = future.result()
+            except KilledWorker as error:  # its workers died more often than the scheduler allows
+                value = TaskError("KilledWorker", str(error).splitlines()[0])
+            yield number, value
 
 
 def _guarded(function: Callable[[Any], Any], item: Any) -> Any:

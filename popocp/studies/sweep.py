@@ -32,9 +32,8 @@ import functools
 import io
 import json
 import math
-import tempfile
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -47,6 +46,7 @@ from popocp.io import read_bounded, write_atomic, write_directory, write_json
 from popocp.spec.limits import MAX_RESULT_FILE_BYTES, MAX_ROBOTS
 from popocp.studies.cases import Case, Variation, build_cases, combine
 from popocp.studies.executor import Executor, TaskError
+from popocp.studies.tasks import CasePlan, Task, case_row
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -64,14 +64,6 @@ TAIL = ("directory", "message")
 
 #: What a sweep's status can be.
 STATUSES = ("running", "interrupted", "complete")
-
-
-@dataclass(frozen=True)
-class CaseOutcome:
-    """What a worker sends back for one case: its result files (name → bytes) and its row's values."""
-
-    files: dict[str, bytes]
-    row: dict[str, Any]
 
 
 @dataclass
@@ -350,7 +342,7 @@ def run(
             todo.append(case)
     if announce and resume:
         announce(f"resuming: {len(sweep.cases) - len(todo)} of {len(sweep.cases)} cases are done")
-    tasks = [_task(case, sweep, in_process=not executor.parallel) for case in todo]
+    plans = [_plan(case, sweep, in_process=not executor.parallel) for case in todo]
     from popocp.plotting.figures import preload as preload_pyplot, save_figure
 
     tables = _Tables(sweep, directory)
@@ -361,8 +353,7 @@ def run(
                 preload_pyplot()  # for sweep.png, while this process waits for the workers
             sweep.status, started = "running", True
             tables.write()
-            for position, outcome in executor.map(solve_case, tasks, progress="sweep"):
-                case = todo[position]
+            for case, outcome in _outcomes(executor, todo, plans):
                 if isinstance(outcome, TaskError):
                     sweep.rows[case.index] = {
                         **sweep.pending_row(case),
@@ -389,6 +380,34 @@ def run(
     return sweep
 
 
+def _outcomes(executor: Executor, cases: list[Case], plans: list[CasePlan]) -> Iterator[tuple[Case, Any]]:
+    """Run every case's tasks (:class:`~popocp.studies.tasks.CasePlan`); yield ``(case, outcome)`` as each ends."""
+    with executor.queue(len(cases), progress="sweep") as queue:
+        owner: dict[int, tuple[Case, CasePlan, int]] = {}
+
+        def submit(case: Case, plan: CasePlan, tasks: list[tuple[int, Task]]) -> None:
+            for slot, (function, argument) in tasks:
+                owner[queue.submit(function, argument)] = (case, plan, slot)
+
+        for case, plan in zip(cases, plans):
+            submit(case, plan, plan.tasks())
+        for number, value in queue:
+            case, plan, slot = owner.pop(number)
+            more, outcome = plan.take(slot, value)
+            submit(case, plan, more)
+            if outcome is not None:
+                queue.advance()
+                yield case, outcome
+
+
+def _plan(case: Case, sweep: Sweep, in_process: bool) -> CasePlan:
+    """A case's tasks: its starts one by one on a cluster if it has several (:mod:`popocp.studies.tasks`)."""
+    problem = case.problem
+    starts = 1 + problem.multistart.random + len(problem.multistart.shifts)
+    split = not in_process and not problem.stationary and starts > 1
+    return CasePlan(problem, _task(case, sweep, in_process), split)
+
+
 def _task(case: Case, sweep: Sweep, in_process: bool) -> dict[str, Any]:
     """What a worker needs for a case: plain data only (the CasADi functions are built in the worker).
 
@@ -413,45 +432,6 @@ def case_seed(seed: int, identity: str) -> int:
     )
 
 
-def solve_case(task: Mapping[str, Any]) -> CaseOutcome:
-    """Solve one case in a worker: its files and its row (:class:`CaseOutcome`); raises on any failure."""
-    from popocp.optimize.solve import solve
-    from popocp.spec.problem import build_problem
-
-    problem = task.get("problem") or build_problem(task["data"], task["source"])
-    result = solve(problem, task["method"])
-    with tempfile.TemporaryDirectory(prefix="popocp-case-") as scratch:
-        case = result.save(Path(scratch) / "case", figures=task["figures"])
-        simulation = None
-        if task["robots"]:
-            from popocp.analysis.agents import simulate
-
-            simulation = simulate(result, robots=task["robots"], seed=task["seed"])
-            write_json(case / "simulate.json", simulation.summary())
-        files = {path.name: path.read_bytes() for path in sorted(case.iterdir()) if path.is_file()}
-    summary = json.loads(files["summary.json"])
-    return CaseOutcome(files, _row(summary, json.loads(files["simulate.json"]) if simulation else None))
-
-
-def _row(summary: Mapping[str, Any], simulation: Mapping[str, Any] | None) -> dict[str, Any]:
-    """A case's row from its ``summary.json`` (and ``simulate.json``)."""
-    row = {
-        "status": summary["status"],
-        "success": summary["success"],
-        "J": summary["J"],
-        "J_eps": summary["J_eps"],
-        "J_fine": summary["J_fine"],
-        "iterations": summary["iterations"],
-        "wall_time_s": summary["wall_time_s"],
-        "message": "" if summary["success"] else summary["message"],
-        **{f"switches.{name}": times for name, times in summary["switching_times"].items()},
-    }
-    if simulation is not None:
-        low, high = simulation["ci95"]
-        row.update({"J_mc": simulation["J_mc"], "J_mc_ci95_low": low, "J_mc_ci95_high": high})
-    return row
-
-
 def _finished_row(case: Case, directory: Path, sweep: Sweep) -> dict[str, Any] | None:
     """The row of a case whose directory is complete and of this case (else None: it runs again)."""
     folder = directory / "cases" / case.id
@@ -470,7 +450,7 @@ def _finished_row(case: Case, directory: Path, sweep: Sweep) -> dict[str, Any] |
         or summary.get("method") != sweep.method
     ):
         return None
-    return {**sweep.pending_row(case), **_row(summary, simulation)}
+    return {**sweep.pending_row(case), **case_row(summary, simulation)}
 
 
 def _claim(directory: Path, resume: bool) -> None:
