@@ -16,8 +16,10 @@ it has started) and ``complete`` at the end. A case's directory appears at once 
 the rest, even if the process was killed between two writes of the tables.
 
 The workers solve, draw and write each case into a temporary directory and send its files back; this process
-is the only one that writes the output directory, so nothing needs a shared file system. A case that raises is
-a row with ``status: error`` and the message, and the sweep goes on.
+is the only one that writes the output directory, so nothing needs a shared file system. On a cluster, a case
+of several starts runs each start as a task of its own, and its Result in one more (:mod:`popocp.studies.tasks`),
+so that the workers share the starts of the last cases; the numbers are those of one process. A case that
+raises is a row with ``status: error`` and the message, and the sweep goes on.
 
 Seeds: ``multistart.random`` starts use the spec's ``multistart.seed`` (every case the same, common random
 numbers; vary it to change them). The Monte Carlo of ``robots`` draws from
