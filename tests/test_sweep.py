@@ -356,8 +356,9 @@ def test_a_local_cluster_runs_its_workers_without_dask_malloc_trimming_and_profi
     assert loaded == [fork_server] * len(loaded)
 
 
-def test_killing_a_worker_mid_sweep_loses_no_finished_case(tmp_path, cluster):
-    problem = popocp.load(PAPER_SPEC, SMALL[1::2])
+@pytest.mark.parametrize("starts", [(), SEVERAL_STARTS], ids=["one start", "several starts"])
+def test_killing_a_worker_mid_sweep_loses_no_finished_case(tmp_path, cluster, starts):
+    problem = popocp.load(PAPER_SPEC, [*SMALL[1::2], *starts[1::2]])
     client = distributed.Client(cluster)
     pids = list(client.run(os.getpid).values())
     killed: dict[str, object] = {}
