@@ -337,11 +337,12 @@ def test_a_local_cluster_runs_its_workers_without_dask_malloc_trimming_and_profi
     script = (
         "import json, sys\n"
         "import dask\n"
+        "from popocp.plotting.figures import PYPLOT\n"
         "from popocp.studies.executor import Executor, WORKER_PRELOAD\n"
         "with Executor(workers=2) as executor:\n"
         "    env = dict(executor.map(__import__('os').getenv, ['MALLOC_TRIM_THRESHOLD_', 'OMP_NUM_THREADS']))\n"
         "    profiling = [v for _, v in executor.map(dask.config.get, ['distributed.worker.profile.enabled'] * 2)]\n"
-        "    loaded = [v for _, v in executor.map(lambda name: name in sys.modules, WORKER_PRELOAD)]\n"
+        "    loaded = [v for _, v in executor.map(lambda name: name in sys.modules, [*WORKER_PRELOAD, PYPLOT])]\n"
         "print(json.dumps([env, profiling, loaded]))\n"
     )
     environment = {k: v for k, v in os.environ.items() if k not in ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS")}
@@ -353,7 +354,7 @@ def test_a_local_cluster_runs_its_workers_without_dask_malloc_trimming_and_profi
     assert env == {"0": None, "1": "1"}
     assert profiling == [False, False]
     fork_server = "forkserver" in __import__("multiprocessing").get_all_start_methods()
-    assert loaded == [fork_server] * len(loaded)
+    assert len(loaded) == 5 and loaded == [fork_server] * 5
 
 
 @pytest.mark.parametrize("starts", [(), SEVERAL_STARTS], ids=["one start", "several starts"])

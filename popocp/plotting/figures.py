@@ -26,6 +26,10 @@ if TYPE_CHECKING:
     from popocp.optimize.result import Result
     from popocp.spec.problem import Problem
 
+#: The module that draws: imported inside the functions, on a thread by :func:`preload`, and by the fork server
+#: of a local Dask cluster before it forks the workers (:func:`popocp.studies.executor.start_fork_server`).
+PYPLOT = "matplotlib.pyplot"
+
 #: A state whose density never exceeds this (in absolute value) counts as empty and is not drawn.
 EMPTY_DENSITY = 1e-9
 
@@ -53,7 +57,7 @@ def preload() -> None:
     import importlib
     import threading
 
-    threading.Thread(target=importlib.import_module, args=("matplotlib.pyplot",), daemon=True).start()
+    threading.Thread(target=importlib.import_module, args=(PYPLOT,), daemon=True).start()
 
 
 #: Margins of :func:`stacked_axes` in inches: (left, right, bottom, top, gap between two axes).

@@ -70,13 +70,14 @@ LOCAL_WORKER_CONFIG: dict[str, Any] = {
     "distributed.worker.memory.monitor-interval": "1s",
 }
 
-#: What a local cluster's fork server imports before it forks the first worker (module docstring): Dask, the
-#: solve stack with CasADi (imported lazily elsewhere), and the figures a case draws.
-WORKER_PRELOAD = ("distributed", "casadi", "popocp.optimize.solve", "popocp.studies.sweep", "matplotlib.pyplot")
+#: What a local cluster's fork server imports before it forks the first worker (module docstring): Dask and the
+#: solve stack with CasADi (imported lazily elsewhere); pyplot, for the figures a case draws, is added by
+#: :func:`start_fork_server` (:data:`popocp.plotting.figures.PYPLOT`).
+WORKER_PRELOAD = ("distributed", "casadi", "popocp.optimize.solve", "popocp.studies.sweep")
 
 
 def start_fork_server() -> bool:
-    """Start multiprocessing's fork server with :data:`WORKER_PRELOAD`, if the system has one and it is not running.
+    """Start multiprocessing's fork server with :data:`WORKER_PRELOAD` and pyplot, unless it runs or there is none.
 
     It returns at once; the server imports the modules in its own process. A server that already runs (started
     earlier in this process) is kept, with what it imported.
@@ -90,7 +91,9 @@ def start_fork_server() -> bool:
         return False
     from multiprocessing import forkserver
 
-    forkserver.set_forkserver_preload(list(WORKER_PRELOAD))
+    from popocp.plotting.figures import PYPLOT
+
+    forkserver.set_forkserver_preload([*WORKER_PRELOAD, PYPLOT])
     forkserver.ensure_running()
     return True
 
