@@ -23,7 +23,7 @@ Some of Dask's defaults slow popocp's solves, and a local cluster runs without t
 - each worker process is *spawned*: a fresh interpreter that imports Dask, and then, with its first task,
   popocp's solve stack, CasADi and matplotlib, about 1.5 s before its first solve. Where the system has one
   (Linux, macOS), a local cluster's workers are instead forked from multiprocessing's *fork server*, which
-  imports :data:`WORKER_PRELOAD` once, while this process starts the scheduler. The fork server is a
+  imports :data:`WORKER_PRELOAD` and pyplot once, while this process starts the scheduler. The fork server is a
   single-threaded process, so forking from it is safe, and each worker starts with those modules loaded.
 
 Start remote workers without ``MALLOC_TRIM_THRESHOLD_`` and without the profiler, for example with
