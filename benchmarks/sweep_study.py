@@ -3,13 +3,15 @@
 Usage (from the repository root, on a quiet machine): ``OMP_NUM_THREADS=1 .venv/bin/python
 benchmarks/sweep_study.py [--repeats R] [--quick]``. Writes ``benchmarks/SWEEP.md`` and ``benchmarks/sweep.json``.
 
-1. **Speed-up**: an 8-case ε sweep of the paper's problem (its spec, one start: ``multistart.shifts=[]``),
+1. **Speed-up**: an 8-case ε sweep of the paper's problem (its spec as it is, three starts per case, and with one
+   start: ``multistart.shifts=[]``),
    ``--workers 1`` (in this process) against ``--workers 2`` (a local Dask cluster, started and stopped inside
    the timed command), alternating in one run; the wall time is the whole ``popocp sweep`` process. The
    numbers of both runs must be identical.
-2. **Overhead**: a 64-case ε sweep of a tiny spec (16 cells, 10 intervals, one start): the whole command's wall
-   time against the sum of the cases' solve times (``wall_time_s`` of each case), without and with the
-   per-case figures, in this process, and on two workers (against half the sum). A 1-case sweep of the same
+2. **Overhead**: a 64-case ε sweep of a tiny spec (the paper's with 16 cells and 10 intervals, with one start and
+   with its own three): the whole command's wall time against the sum of the cases' solve times (``wall_time_s``
+   of each case), without (and with ``--figures``, also with) the per-case figures, in this process, and on two
+   workers (against half the sum). A 1-case sweep of the same
    spec, run beside each, splits the overhead into what a sweep pays once (start-up, imports, the cluster,
    sweep.png) and what it pays per case (validation, writing, scheduling).
 """
@@ -32,7 +34,8 @@ ROOT = HERE.parent
 SPEC = ROOT / "problems" / "milutinovic_lima_2006.yaml"
 POPOCP = [sys.executable, "-m", "popocp.cli"]
 ONE_START = ["--set", "multistart.shifts=[]"]
-TINY = ["--set", "discretization.cells=16", "--set", "intervals=10", *ONE_START]
+TINY_GRID = ["--set", "discretization.cells=16", "--set", "intervals=10"]
+TINY = [*TINY_GRID, *ONE_START]
 
 sys.path.insert(0, str(HERE))
 from run import commit, machine  # noqa: E402
@@ -94,18 +97,20 @@ def main() -> None:
 
         overhead = []
         runs = [
-            ("workers 1, no figures", ["--workers", "1", "--no-figures"]),
-            ("workers 2, no figures", ["--workers", "2", "--no-figures"]),
+            ("one start, workers 1, no figures", TINY, ["--workers", "1", "--no-figures"]),
+            ("one start, workers 2, no figures", TINY, ["--workers", "2", "--no-figures"]),
+            ("the spec's 3 starts, workers 1, no figures", TINY_GRID, ["--workers", "1", "--no-figures"]),
+            ("the spec's 3 starts, workers 2, no figures", TINY_GRID, ["--workers", "2", "--no-figures"]),
         ]
         if args.figures:
-            runs.insert(1, ("workers 1, figures", ["--workers", "1"]))
-        for label, extra in runs:
+            runs.insert(1, ("one start, workers 1, figures", TINY, ["--workers", "1"]))
+        for label, tiny, extra in runs:
             ratios, walls, sums, fixed, per_case = [], [], [], [], []
             parallel = 2 if "workers 2" in label else 1
             for _ in range(repeats):
-                wall, summary = sweep([*TINY, "--vary", "epsilon=1e-6:1e-1:64:log", *extra], scratch / "overhead")
+                wall, summary = sweep([*tiny, "--vary", "epsilon=1e-6:1e-1:64:log", *extra], scratch / "overhead")
                 total = sum(row["wall_time_s"] for row in summary["rows"])
-                one_wall, one = sweep([*TINY, "--vary", "epsilon=1e-6", *extra], scratch / "overhead1")
+                one_wall, one = sweep([*tiny, "--vary", "epsilon=1e-6", *extra], scratch / "overhead1")
                 one_total = one["rows"][0]["wall_time_s"]
                 walls.append(wall)
                 sums.append(total)
@@ -153,7 +158,7 @@ def main() -> None:
             for s in out["speedup"]
         ),
         "",
-        "## Overhead: 64-case ε sweep of a tiny spec (16 cells, 10 intervals, one start)",
+        "## Overhead: 64-case ε sweep of a tiny spec (the paper's, with 16 cells and 10 intervals)",
         "",
         (
             "Overhead = the command's wall time over the sum of the cases' solve times (on two workers: over half of "
