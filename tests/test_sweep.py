@@ -199,6 +199,64 @@ def test_a_case_plan_run_in_this_process_gives_the_result_of_solve():
     assert summary["winning_start"] == alone.starts[alone.winner].label
 
 
+def started_and_slept(seconds: float) -> float:
+    """A task for the queue tests: when it started (wall clock), after sleeping ``seconds``."""
+    started = time.time()
+    time.sleep(seconds)
+    return started
+
+
+def test_a_task_queue_in_this_process_runs_the_highest_priority_first_and_drops_what_is_cancelled():
+    from popocp.studies.executor import Executor
+
+    order = []
+    with Executor(workers=1) as executor, executor.queue(1) as queue:
+        first, second, third = (queue.submit(abs, -k) for k in (1, 2, 3))
+        queue.cancel([third])
+        for number, value in queue:
+            order.append(value)
+            if number == first:
+                queue.submit(abs, -10, priority=1)  # submitted later, runs before `second`
+    assert order == [1, 10, 2] and second == 1
+
+
+def test_on_a_cluster_a_later_stage_of_higher_priority_overtakes_the_waiting_tasks(cluster):
+    """Without priorities Dask runs tasks in the order they came: a case's later starts would wait for every
+    other case's first ones, and no case would end until the sweep nearly had."""
+    from popocp.studies.executor import Executor
+
+    with Executor(scheduler=cluster.scheduler_address) as executor, executor.queue(1) as queue:
+        waiting = [queue.submit(started_and_slept, 0.3) for _ in range(12)]  # on two workers: 6 rounds of 0.3 s
+        started: dict[int, float] = {}
+        later = None
+        for number, value in queue:
+            started[number] = value
+            if later is None:
+                later = queue.submit(started_and_slept, 0.0, priority=1)
+    assert started[later] < min(started[number] for number in waiting[-4:])  # it waits a round at most
+
+
+def test_a_task_queue_left_early_cancels_what_is_still_pending_on_the_cluster(cluster):
+    from popocp.studies.executor import Executor
+
+    with Executor(scheduler=cluster.scheduler_address) as executor:
+        with executor.queue(1) as queue:
+            numbers = [queue.submit(started_and_slept, 1.0) for _ in range(6)]
+            queue.cancel(numbers[1:3])
+            number, _ = next(iter(queue))
+        assert number not in numbers[1:3]
+        client = distributed.Client(cluster.scheduler_address)
+        try:
+            deadline = time.monotonic() + 30
+            while client.run_on_scheduler(lambda dask_scheduler: len(dask_scheduler.tasks)) and (
+                time.monotonic() < deadline
+            ):
+                time.sleep(0.05)
+            assert client.run_on_scheduler(lambda dask_scheduler: len(dask_scheduler.tasks)) == 0
+        finally:
+            client.close()
+
+
 # --- robust like a batch system ------------------------------------------------------------------------------
 
 

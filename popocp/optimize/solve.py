@@ -310,26 +310,26 @@ def solve(
     clock = time.perf_counter()
     solver = StartSolver(problem, method, transcription=transcription, verbose=verbose, announce=announce)
     starts: list[Start] = []
-    try:
-        with _interruptible() as interrupted:
-            for label, start in first_guesses(problem, guess, multistart):
-                starts.append(solver.run(label, start))
-                interrupted()
-            for label, start in shifted_guesses(problem, starts, multistart):
-                starts.append(solver.run(label, start))
-                interrupted()
-    except SpecError as error:  # e.g. the NLP solver rejected an option: name the spec it came from
-        if error.source != "<spec>":
-            raise
-        raise SpecError(error.reason, source=problem.source, path=error.path) from None
+    with _interruptible() as interrupted:
+        for label, start in first_guesses(problem, guess, multistart):
+            starts.append(solver.run(label, start))
+            interrupted()
+        for label, start in shifted_guesses(problem, starts, multistart):
+            starts.append(solver.run(label, start))
+            interrupted()
     return solver.result(starts, clock)
 
 
 def first_guesses(
     problem: Problem, guess: np.ndarray | None = None, multistart: bool = True
 ) -> list[tuple[str, np.ndarray]]:
-    """The starts that do not depend on others: ``guess`` if given, else :func:`starting_guesses` (the first only
-    without ``multistart``); ``(label, (K, C) controls)`` each."""
+    """The starts that depend on no other: ``guess``, or :func:`starting_guesses` (the first only, without multistart).
+
+    Returns
+    -------
+    list of (str, numpy.ndarray)
+        ``(label, (K, C) controls)`` per start.
+    """
     if guess is not None:
         return [("given guess", np.asarray(guess, dtype=float))]
     guesses = starting_guesses(problem)
@@ -380,7 +380,12 @@ class StartSolver:
                 f"start '{label}' ({self.method}/{self.name}, {self.problem.discretization.label} cells, "
                 f"{self.problem.discretization.scheme})"
             )
-        solution = self._run(self.reduced, start)
+        try:
+            solution = self._run(self.reduced, start)
+        except SpecError as error:  # e.g. the NLP solver rejected an option: name the spec it came from
+            if error.source != "<spec>":
+                raise
+            raise SpecError(error.reason, source=self.problem.source, path=error.path) from None
         point = self.reduced.at(solution.controls)
         return Start(label, point.J, point.J_eps, solution)
 

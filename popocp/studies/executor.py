@@ -21,8 +21,8 @@ Some of Dask's defaults slow popocp's solves, and a local cluster runs without t
 - the event loops' 20 ms tick, the 0.5 s system monitor and the 0.1 s memory monitor wake every worker and the
   scheduler often; on two cores their CPU time is taken from the solves, so they tick once a second here;
 - each worker process is *spawned*: a fresh interpreter that imports Dask, and then, with its first task,
-  popocp's solve stack, CasADi and matplotlib, about 1.5 s before its first solve. Where the system has one
-  (Linux, macOS), a local cluster's workers are instead forked from multiprocessing's *fork server*, which
+  popocp's solve stack, CasADi and matplotlib, about 1.5 s before its first solve. On Linux a local
+  cluster's workers are instead forked from multiprocessing's *fork server* (:func:`start_fork_server`), which
   imports :data:`WORKER_PRELOAD` and pyplot once, while this process starts the scheduler. The fork server is a
   single-threaded process, so forking from it is safe, and each worker starts with those modules loaded.
 
@@ -44,11 +44,12 @@ Dask is an optional extra: ``pip install 'popocp[dask]'``.
 
 from __future__ import annotations
 
+import heapq
 import logging
 import multiprocessing
 import os
-from collections import deque
-from collections.abc import Callable, Iterator, Sequence
+import sys
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, Self
 
@@ -73,21 +74,24 @@ LOCAL_WORKER_CONFIG: dict[str, Any] = {
 #: What a local cluster's fork server imports before it forks the first worker (module docstring): Dask and the
 #: solve stack with CasADi (imported lazily elsewhere); pyplot, for the figures a case draws, is added by
 #: :func:`start_fork_server` (:data:`popocp.plotting.figures.PYPLOT`).
-WORKER_PRELOAD = ("distributed", "casadi", "popocp.optimize.solve", "popocp.studies.sweep")
+WORKER_PRELOAD = ("distributed", "casadi", "popocp.optimize.solve", "popocp.studies.tasks")
 
 
 def start_fork_server() -> bool:
-    """Start multiprocessing's fork server with :data:`WORKER_PRELOAD` and pyplot, unless it runs or there is none.
+    """Start multiprocessing's fork server with :data:`WORKER_PRELOAD` and pyplot, on Linux.
 
-    It returns at once; the server imports the modules in its own process. A server that already runs (started
-    earlier in this process) is kept, with what it imported.
+    It returns at once; the server imports the modules in its own process. Its environment is this process's
+    now (``OMP_NUM_THREADS`` and ``MPLBACKEND`` are set before), and its workers inherit it. A fork server that
+    already runs in this process (one started earlier, here or by other code) is used as it is: its workers
+    import what they need at their first task, as spawned ones do.
 
     Returns
     -------
     bool
-        Whether local workers can be forked from it (False on systems without ``forkserver``, e.g. Windows).
+        Whether local workers are to be forked from it. False elsewhere: CPython spawns processes by default
+        on macOS, where forking after system libraries have started is unsafe, and Windows has no fork.
     """
-    if "forkserver" not in multiprocessing.get_all_start_methods():
+    if not sys.platform.startswith("linux") or "forkserver" not in multiprocessing.get_all_start_methods():
         return False
     from multiprocessing import forkserver
 
@@ -160,9 +164,10 @@ def check_workers(workers: int | None, scheduler: str | None, source: str = "com
 
 
 class Executor:
-    """Runs independent tasks in this process, on a local Dask cluster or on an existing Dask scheduler.
+    """Runs tasks in this process, on a local Dask cluster or on an existing Dask scheduler.
 
     Use it as a context manager; the cluster (if any) starts on entry and stops on exit, also on Ctrl-C.
+    :meth:`map` runs independent tasks; :meth:`queue` takes tasks that depend on earlier ones' values.
 
     Parameters
     ----------
@@ -285,8 +290,22 @@ class Executor:
     def queue(self, total: int, *, progress: str | None = None) -> TaskQueue:
         """A :class:`TaskQueue` on this executor, for tasks that are submitted as earlier ones finish.
 
-        ``total`` is the length of the progress bar (shown with ``progress``), which :meth:`TaskQueue.advance`
-        moves: a unit of work may take several tasks.
+        Parameters
+        ----------
+        total
+            The length of the progress bar, which :meth:`TaskQueue.advance` moves: a unit of work (a sweep's
+            case) may take several tasks.
+        progress
+            The progress bar's label; None: no bar.
+
+        Returns
+        -------
+        TaskQueue
+
+        Raises
+        ------
+        RuntimeError
+            For a parallel executor outside its ``with`` block.
         """
         if self.parallel and self._client is None:
             raise RuntimeError("Executor.queue runs on Dask only inside 'with Executor(...)'")
@@ -299,7 +318,9 @@ class TaskQueue:
     Use it as a context manager (from :meth:`Executor.queue`); on exit the tasks still pending are cancelled.
     Iterating yields ``(number, value)`` as tasks finish (number: the order of :meth:`submit`), until none
     is pending, including those submitted meanwhile. ``value`` is a :class:`TaskError` where the task raised.
-    In this process each task runs, in order, when the iteration reaches it; on Dask as workers free up.
+    Among the tasks waiting for a worker, the one of highest ``priority`` starts first, and of equal
+    priority the one submitted first. In this process the tasks run one at a time, in that order, as the
+    iteration reaches them.
 
     Examples
     --------
@@ -319,8 +340,9 @@ class TaskQueue:
 
         self._client = client
         self._bar = tqdm(total=total, desc=progress, unit="task", disable=None if progress else True, leave=False)
-        self._waiting: deque[tuple[int, Callable[[Any], Any], Any]] = deque()  # in this process
-        self._futures: dict[str, tuple[int, Any]] = {}  # on Dask: key → (number, future)
+        self._waiting: list[tuple[int, int, Callable[[Any], Any], Any]] = []  # in this process: a heap
+        self._futures: dict[int, Any] = {}  # on Dask: number → future
+        self._numbers: dict[str, int] = {}  # future key → number
         self._finished: Any = None
         self._submitted = 0
 
@@ -328,27 +350,51 @@ class TaskQueue:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        if self._futures:
-            self._client.cancel([future for _, future in self._futures.values()])
-        self._futures.clear()
-        self._waiting.clear()
-        self._bar.close()
+        try:
+            self.cancel(list(self._futures))
+        finally:
+            self._waiting.clear()
+            self._bar.close()
 
-    def submit(self, function: Callable[[Any], Any], item: Any) -> int:
-        """Queue ``function(item)``; returns its number, the one iteration yields with its value."""
+    def submit(self, function: Callable[[Any], Any], item: Any, *, priority: int = 0) -> int:
+        """Queue ``function(item)``.
+
+        Parameters
+        ----------
+        function, item
+            The task: a function of one argument, both picklable for Dask.
+        priority
+            Tasks of higher priority start first (Dask's ``priority``).
+
+        Returns
+        -------
+        int
+            The task's number, the one iteration yields with its value.
+        """
         number, self._submitted = self._submitted, self._submitted + 1
         if self._client is None:
-            self._waiting.append((number, function, item))
+            heapq.heappush(self._waiting, (-priority, number, function, item))
             return number
         from distributed import as_completed
 
-        future = self._client.submit(_guarded, function, item, pure=False)
-        self._futures[future.key] = (number, future)
+        future = self._client.submit(_guarded, function, item, pure=False, priority=priority)
+        self._futures[number], self._numbers[future.key] = future, number
         if self._finished is None:
-            self._finished = as_completed([future])
+            self._finished = as_completed([future], loop=self._client.loop)
         else:
             self._finished.add(future)
         return number
+
+    def cancel(self, numbers: Iterable[int]) -> None:
+        """Cancel these tasks if they have not finished; iteration will not yield them."""
+        numbers = set(numbers)
+        if self._client is None:
+            self._waiting = [task for task in self._waiting if task[1] not in numbers]
+            heapq.heapify(self._waiting)
+            return
+        futures = [self._futures.pop(number) for number in numbers if number in self._futures]
+        if futures:
+            self._client.cancel(futures)
 
     def advance(self) -> None:
         """Move the progress bar by one unit of work."""
@@ -357,14 +403,16 @@ class TaskQueue:
     def __iter__(self) -> Iterator[tuple[int, Any]]:
         if self._client is None:
             while self._waiting:
-                number, function, item = self._waiting.popleft()
+                _, number, function, item = heapq.heappop(self._waiting)
                 yield number, _guarded(function, item)
             return
         from distributed import KilledWorker
 
         while self._finished is not None and not self._finished.is_empty():
             future = next(self._finished)
-            number, _ = self._futures.pop(future.key)
+            number = self._numbers.pop(future.key)
+            if self._futures.pop(number, None) is None:  # cancelled
+                continue
             try:
                 value = future.result()
             except KilledWorker as error:  # its workers died more often than the scheduler allows

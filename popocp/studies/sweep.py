@@ -389,7 +389,7 @@ def _outcomes(executor: Executor, cases: list[Case], plans: list[CasePlan]) -> I
 
         def submit(case: Case, plan: CasePlan, tasks: list[tuple[int, Task]]) -> None:
             for slot, (function, argument) in tasks:
-                owner[queue.submit(function, argument)] = (case, plan, slot)
+                owner[queue.submit(function, argument, priority=plan.stage)] = (case, plan, slot)
 
         for case, plan in zip(cases, plans):
             submit(case, plan, plan.tasks())
@@ -397,16 +397,24 @@ def _outcomes(executor: Executor, cases: list[Case], plans: list[CasePlan]) -> I
             case, plan, slot = owner.pop(number)
             more, outcome = plan.take(slot, value)
             submit(case, plan, more)
-            if outcome is not None:
-                queue.advance()
-                yield case, outcome
+            if outcome is None:
+                continue
+            if isinstance(outcome, TaskError):  # the case's other starts are of no use now
+                siblings = [n for n, (_, other, _) in owner.items() if other is plan]
+                queue.cancel(siblings)
+                for sibling in siblings:
+                    del owner[sibling]
+            queue.advance()
+            yield case, outcome
 
 
 def _plan(case: Case, sweep: Sweep, in_process: bool) -> CasePlan:
     """A case's tasks: its starts one by one on a cluster if it has several (:mod:`popocp.studies.tasks`)."""
+    from popocp.optimize.solve import first_guesses
+
     problem = case.problem
-    starts = 1 + problem.multistart.random + len(problem.multistart.shifts)
-    split = not in_process and not problem.stationary and starts > 1
+    split = not in_process and not problem.stationary
+    split = split and len(first_guesses(problem)) + len(problem.multistart.shifts) > 1
     return CasePlan(problem, _task(case, sweep, in_process), split)
 
 

@@ -135,6 +135,15 @@ class CasePlan:
     split
         Run each start as a task of its own (on a cluster, for a case of several starts; see the module
         docstring); else the case is one :func:`solve_case`.
+
+    Attributes
+    ----------
+    stage
+        The stage of the tasks last handed out: 0 the first guesses (or the whole case), 1 the shifted starts,
+        2 the Result. Submitted with it as their priority, a case that has begun ends before the first guesses
+        of the cases after it run. Without that, Dask would run every case's first guesses before any shifted
+        start, the first case would end only near the end of the sweep, and Ctrl-C would find almost nothing
+        finished.
     """
 
     problem: Problem
@@ -143,13 +152,12 @@ class CasePlan:
     starts: list[Start | None] = field(default_factory=list)
     pending: int = 0
     elapsed: float = 0.0
-    shifted: bool = False
+    stage: int = 0
     done: bool = False
 
     def tasks(self) -> list[tuple[int, Task]]:
         """The first tasks, as ``(slot, (function, argument))``: the case, or one per first guess."""
         if not self.split:
-            self.pending = 1
             return [(0, (solve_case, self.task))]
         from popocp.optimize.solve import first_guesses
 
@@ -170,14 +178,14 @@ class CasePlan:
         if self.pending:
             return [], None
         starts = [start for start in self.starts if start is not None]
-        if not self.shifted:
+        if self.stage == 0:
             from popocp.optimize.solve import shifted_guesses
 
-            self.shifted = True
+            self.stage = 1
             later = shifted_guesses(self.problem, starts)
             if later:
                 return self._starts(later), None
-        self.pending = 1
+        self.stage, self.pending = 2, 1
         return [(len(self.starts), (finish_case, {**self.task, "starts": starts, "elapsed": self.elapsed}))], None
 
     def _starts(self, guesses: list[tuple[str, Any]]) -> list[tuple[int, Task]]:
