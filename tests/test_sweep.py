@@ -270,6 +270,7 @@ def test_a_failing_case_is_a_row_with_its_message_and_the_exit_code_is_1(capsys,
     assert (
         bad["status"] == "error" and bad["success"] is False and "No such IPOPT option: bogus_option" in bad["message"]
     )
+    assert PAPER_SPEC.name in bad["message"]  # on a worker as in one process: the option came from the spec
     assert not (tmp_path / bad["directory"]).exists()
     assert rejected["status"] == "Maximum_Iterations_Exceeded" and rejected["success"] is False  # not converged
     assert (tmp_path / rejected["directory"] / "summary.json").exists()  # but a result, with its files
