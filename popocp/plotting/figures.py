@@ -52,12 +52,24 @@ def preload() -> None:
     """Import pyplot on a background thread, so that a solve that ends in figures does not wait for it.
 
     The import then overlaps the solve (whose sparse kernels and Ipopt release
-    the GIL); a later ``import matplotlib.pyplot`` waits for it to finish.
+    the GIL); a later ``import matplotlib.pyplot`` waits for it to finish. A preload
+    that fails is not reported: the import that needs pyplot runs again where the
+    figure is drawn, and fails there with its own error. (Once, in a sweep's
+    benchmark run, the thread's import raised ``No module named 'fontTools'``
+    while the main thread imported other modules; the sweep's figure was drawn.)
     """
-    import importlib
     import threading
 
-    threading.Thread(target=importlib.import_module, args=(PYPLOT,), daemon=True).start()
+    threading.Thread(target=_import_quietly, args=(PYPLOT,), daemon=True).start()
+
+
+def _import_quietly(name: str) -> None:
+    """Import ``name`` ahead of its use, ignoring a failure (see :func:`preload`)."""
+    import contextlib
+    import importlib
+
+    with contextlib.suppress(Exception):
+        importlib.import_module(name)
 
 
 #: Margins of :func:`stacked_axes` in inches: (left, right, bottom, top, gap between two axes).
