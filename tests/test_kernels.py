@@ -144,7 +144,8 @@ def test_a_batch_of_generators_acts_as_each_generator_on_its_slice(profiled, pat
     block = rng.normal(size=(disc.size, 5, 3))
     for transpose in (False, True):
         batch = family.at(controls, transpose)
-        assert batch.batched and not family.at(controls[0], transpose).batched
+        assert batch.switching.ndim == 4 and batch.switching.shape[0] == len(controls)
+        assert family.at(controls[0], transpose).switching.ndim == 3
         for apply in (lambda a, x: a @ x, lambda a, x: a.step(x), lambda a, x: np.moveaxis(a.along(x), 0, -1)):
             together = apply(batch, block)
             for b, u in enumerate(controls):

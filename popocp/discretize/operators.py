@@ -80,11 +80,6 @@ class Generator:
         """Number of discrete states N."""
         return self.switching.shape[-1]
 
-    @property
-    def batched(self) -> bool:
-        """Whether this is a batch of generators (a leading axis B on :attr:`switching`)."""
-        return self.switching.ndim == 4
-
     def mix(self, matrix: np.ndarray, x: np.ndarray) -> np.ndarray:
         """``Σ_g (matrix[g] ⊗ diag(d_g)) x`` for ``(P, N, N)`` matrices: ``(matrix[0] ⊗ I) x`` if uniform.
 
