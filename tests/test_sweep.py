@@ -172,12 +172,13 @@ def test_on_two_workers_the_starts_of_a_case_are_tasks_of_their_own_with_the_num
 
 def test_a_case_plan_run_in_this_process_gives_the_result_of_solve():
     """The tasks of a split case (first guesses, shifted guesses, the Result) rebuild what solve() makes."""
+    from popocp.optimize.solve import first_guesses
     from popocp.studies.executor import Executor
     from popocp.studies.tasks import CaseOutcome, CasePlan
 
     problem = popocp.load(PAPER_SPEC, [*SMALL[1::2], *SEVERAL_STARTS[1::2]])
     task = {"data": problem.data, "source": problem.source, "method": "direct", "robots": 0, "seed": None}
-    plan = CasePlan(problem, {**task, "figures": False}, split=True)
+    plan = CasePlan(problem, {**task, "figures": False}, first_guesses(problem))
     outcomes, submitted = [], 0
     with Executor(workers=1) as executor, executor.queue(1) as queue:
         slots = {}

@@ -376,10 +376,7 @@ class StartSolver:
     def run(self, label: str, start: np.ndarray) -> Start:
         """Solve from ``start`` ``(K, C)``; the :class:`Start` with its Solution and its J and J^ε."""
         if self.announce:
-            self.announce(
-                f"start '{label}' ({self.method}/{self.name}, {self.problem.discretization.label} cells, "
-                f"{self.problem.discretization.scheme})"
-            )
+            self.announce(_start_line(self.problem, label, f"{self.method}/{self.name}"))
         try:
             solution = self._run(self.reduced, start)
         except SpecError as error:  # e.g. the NLP solver rejected an option: name the spec it came from
@@ -505,10 +502,7 @@ def solve_stationary(
     starts: list[Start] = []
     for label, start in first_guesses(problem, given, multistart):
         if announce:
-            announce(
-                f"start '{label}' (stationary/{nlp.label}, {problem.discretization.label} cells, "
-                f"{problem.discretization.scheme})"
-            )
+            announce(_start_line(problem, label, f"stationary/{nlp.label}"))
         solution = _timed(solve_stationary_nlp, stationary, start, nlp, problem.solver.options, verbose)
         point = stationary.at(solution.controls[0])
         starts.append(Start(label, point.J, point.J_eps, solution))
@@ -538,6 +532,11 @@ def solve_stationary(
         steps_per_interval=0,
         stationary={"gap": gap, "relaxation_time_h": 1.0 / gap},
     )
+
+
+def _start_line(problem: Problem, label: str, how: str) -> str:
+    """What a start announces: its label, how it is solved and on which grid."""
+    return f"start '{label}' ({how}, {problem.discretization.label} cells, {problem.discretization.scheme})"
 
 
 def _best(starts: list[Start]) -> Start:

@@ -413,9 +413,9 @@ def _plan(case: Case, sweep: Sweep, in_process: bool) -> CasePlan:
     from popocp.optimize.solve import first_guesses
 
     problem = case.problem
-    split = not in_process and not problem.stationary
-    split = split and len(first_guesses(problem)) + len(problem.multistart.shifts) > 1
-    return CasePlan(problem, _task(case, sweep, in_process), split)
+    first = None if in_process or problem.stationary else first_guesses(problem)
+    several = first is not None and len(first) + len(problem.multistart.shifts) > 1
+    return CasePlan(problem, _task(case, sweep, in_process), first if several else None)
 
 
 def _task(case: Case, sweep: Sweep, in_process: bool) -> dict[str, Any]:

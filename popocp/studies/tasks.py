@@ -29,6 +29,8 @@ from popocp.io import write_json
 from popocp.studies.executor import TaskError
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from popocp.optimize.result import Result, Start
     from popocp.spec.problem import Problem
 
@@ -132,9 +134,10 @@ class CasePlan:
     task
         What every task of the case gets (:func:`popocp.studies.sweep` builds it): the spec's data, the
         method, the robots and their seed, whether to draw figures.
-    split
-        Run each start as a task of its own (on a cluster, for a case of several starts; see the module
-        docstring); else the case is one :func:`solve_case`.
+    first
+        The case's first guesses (:func:`popocp.optimize.solve.first_guesses`), to run each start as a task
+        of its own (on a cluster, for a case of several starts; see the module docstring); None: the case is
+        one :func:`solve_case`.
 
     Attributes
     ----------
@@ -148,7 +151,7 @@ class CasePlan:
 
     problem: Problem
     task: dict[str, Any]
-    split: bool
+    first: list[tuple[str, np.ndarray]] | None
     starts: list[Start | None] = field(default_factory=list)
     pending: int = 0
     elapsed: float = 0.0
@@ -157,11 +160,9 @@ class CasePlan:
 
     def tasks(self) -> list[tuple[int, Task]]:
         """The first tasks, as ``(slot, (function, argument))``: the case, or one per first guess."""
-        if not self.split:
+        if self.first is None:
             return [(0, (solve_case, self.task))]
-        from popocp.optimize.solve import first_guesses
-
-        return self._starts(first_guesses(self.problem))
+        return self._starts(self.first)
 
     def take(self, slot: int, value: Any) -> tuple[list[tuple[int, Task]], CaseOutcome | TaskError | None]:
         """Record the value of the task in ``slot``; the tasks that follow, and the case's outcome once it has one.
@@ -188,7 +189,7 @@ class CasePlan:
         self.stage, self.pending = 2, 1
         return [(len(self.starts), (finish_case, {**self.task, "starts": starts, "elapsed": self.elapsed}))], None
 
-    def _starts(self, guesses: list[tuple[str, Any]]) -> list[tuple[int, Task]]:
+    def _starts(self, guesses: list[tuple[str, np.ndarray]]) -> list[tuple[int, Task]]:
         """One :func:`solve_start` per guess, in new slots."""
         first = len(self.starts)
         self.starts.extend([None] * len(guesses))
