@@ -147,3 +147,61 @@ def test_faces_next_to_a_stagnation_use_first_order_upwind():
         )
     assert rho.min() > -1e-6 * rho.max()
     assert rho[19] * dx == pytest.approx(np.sqrt(0.02 * np.pi), rel=1e-3)  # all the mass sits in the pile, cell 19
+
+
+def _face_by_face(left, right, dx, scheme, boundary):
+    """Reference for ``transport_matrix``: the flux of every face and side written out one by one, densely."""
+    cells = left.size - 1
+    periodic = boundary == "periodic"
+    if periodic:
+        left, right = np.concatenate([left[-1:], left[1:-1]]), right[:-1]
+    faces, low, high = left.size, min(scheme.stencil), max(scheme.stencil)
+    rightward, leftward = (left > 0) & (right > 0), (left < 0) & (right < 0)
+    if boundary == "reflecting":
+        rightward[-1] = leftward[0] = False
+    matrix = np.zeros((cells, cells))
+    for face in range(faces):
+        end = not periodic and face in (0, cells)
+        for velocity, to_right in ((left[face], True), (right[face], False)):
+            if not (velocity > 0 if to_right else velocity < 0):
+                continue
+            if end and (boundary == "reflecting" or (face == 0) == to_right):
+                continue
+            reach = range(face - 1 + low, face + high + 1) if to_right else range(face - high, face - low + 2)
+            direction = rightward if to_right else leftward
+            uniform = all(direction[f % faces] for f in reach if periodic or 0 <= f <= cells)
+            for offset, coefficient in ({0: 1.0} if end or not uniform else scheme.stencil).items():
+                cell = face - 1 + offset if to_right else face - offset
+                if periodic:
+                    cell %= cells
+                elif not 0 <= cell < cells:
+                    continue
+                flux = velocity * coefficient / dx
+                if periodic or face >= 1:
+                    matrix[(face - 1) % cells, cell] -= flux
+                if face < cells:
+                    matrix[face, cell] += flux
+    return matrix
+
+
+@pytest.mark.parametrize("boundary", ["outflow", "reflecting", "periodic"])
+@pytest.mark.parametrize("scheme", sorted(SCHEMES))
+def test_transport_matrix_equals_the_fluxes_written_face_by_face(scheme, boundary):
+    """Uniform, sign-changing, stagnating and jumping velocity fields, down to a grid of one cell."""
+    from popocp.discretize.schemes import transport_matrix
+
+    rng = np.random.default_rng(7)
+    for cells in (1, 2, 3, 5, 8, 17):
+        fields = [
+            np.full(cells + 1, 0.7),
+            np.full(cells + 1, -1.3),
+            rng.normal(size=cells + 1),
+            rng.choice([-1.0, 0.0, 2.0], size=cells + 1),
+            np.sin(np.linspace(0, 6, cells + 1)),
+        ]
+        for left in fields:
+            for right in (left, left * rng.choice([1.0, 0.0, -1.0, 0.5], size=cells + 1)):
+                matrix = transport_matrix(left, 0.1, SCHEMES[scheme], right, boundary).toarray()
+                np.testing.assert_allclose(
+                    matrix, _face_by_face(left, right, 0.1, SCHEMES[scheme], boundary), rtol=1e-14, atol=1e-12
+                )

@@ -114,42 +114,45 @@ def transport_matrix(
     if periodic:  # face 0 is face `cells`: seen from the left at the upper end, from the right at the lower
         left, right = np.concatenate([left[-1:], left[1:-1]]), right[:-1]
     faces = left.size
-    low, high = min(scheme.stencil), max(scheme.stencil)
+    offsets, coefficients = np.array(list(scheme.stencil)), np.array(list(scheme.stencil.values()))
+    low, high = int(offsets.min()), int(offsets.max())
     rightward = (left > 0) & (right > 0)  # faces where the flow is uniformly to the right on both sides
     leftward = (left < 0) & (right < 0)
     if boundary == "reflecting":  # a wall stops the flow into it like an obstacle: robots pile up against it
         rightward[-1] = leftward[0] = False
-    # flux[f] = sum over (cell, coefficient) of face f
-    rows, cols, vals = [], [], []
-    for face in range(faces):
-        end = not periodic and face in (0, cells)
-        for velocity, to_right in ((left[face], True), (right[face], False)):
-            if not (velocity > 0 if to_right else velocity < 0):
-                continue  # only v_L⁺ and v_R⁻ carry flux
-            if end and (boundary == "reflecting" or (face == 0) == to_right):
-                continue  # a wall, or an inflow boundary face: zero inflow (eq. (13)) means zero flux
-            # The faces around the stencil's cells: cells face-1+low … face-1+high (v > 0) or face-high … face-low.
-            first, last = (face - 1 + low, face + high) if to_right else (face - high, face - low + 1)
-            direction = rightward if to_right else leftward
-            if periodic:
-                uniform = np.all(np.take(direction, np.arange(first, last + 1), mode="wrap"))
-            else:
-                uniform = np.all(direction[max(first, 0) : min(last, cells) + 1])
-            # An outflow boundary face has no downwind data: first-order upwind there keeps the outflux v ρ ≥ 0.
-            first_order = end or not uniform
-            for offset, coefficient in ({0: 1.0} if first_order else scheme.stencil).items():
-                cell = face - 1 + offset if to_right else face - offset
-                if periodic:
-                    cell %= cells
-                elif not 0 <= cell < cells:
-                    continue  # zero density outside the domain
-                flux = velocity * coefficient / dx
-                if periodic or face - 1 >= 0:  # flux leaves the cell on the left of the face
-                    rows.append((face - 1) % cells)
-                    cols.append(cell)
-                    vals.append(-flux)
-                if face < cells:  # and enters the cell on its right
-                    rows.append(face)
-                    cols.append(cell)
-                    vals.append(flux)
-    return sp.csr_matrix((vals, (rows, cols)), shape=(cells, cells))
+    # Every array below is indexed [face, side, offset, cell on either side of the face], the side being
+    # v_L⁺ (to the right) or v_R⁻ (to the left); the entries are taken in that (C) order.
+    face = np.arange(faces)[:, None]
+    to_right = np.array([True, False])[None, :]
+    velocity = np.stack([left, right], axis=1)  # (faces, 2): only v_L⁺ and v_R⁻ carry flux
+    carries = np.where(to_right, velocity > 0, velocity < 0)
+    end = np.zeros((faces, 1), dtype=bool) if periodic else (face == 0) | (face == cells)
+    # a wall, or an inflow boundary face: zero inflow (eq. (13)) means zero flux
+    carries &= ~(end & ((boundary == "reflecting") | ((face == 0) == to_right)))
+    # The faces around the stencil's cells: face-1+low … face+high (v > 0) or face-high … face-low+1 (v < 0).
+    window = np.arange(high - low + 2)
+    around = np.stack([face - 1 + low + window, face - high + window], axis=1)  # (faces, 2, window)
+    direction = np.stack([rightward, leftward])  # (2, faces)
+    side = np.arange(2)[None, :, None]
+    if periodic:
+        uniform = np.all(direction[side, around % faces], axis=2)
+    else:  # faces beyond the ends are not in the stencil's reach
+        inside = (around >= 0) & (around <= cells)
+        uniform = np.all(direction[side, np.clip(around, 0, cells)] | ~inside, axis=2)
+    # An outflow boundary face has no downwind data: first-order upwind there keeps the outflux v ρ ≥ 0.
+    first_order = (end | ~uniform)[:, :, None]  # (faces, 2, 1): offset 0 with coefficient 1 only
+    coefficient = np.where(first_order, np.where(offsets == 0, 1.0, 0.0), coefficients)
+    used = carries[:, :, None] & (~first_order | (offsets == 0))
+    cell = np.where(to_right[:, :, None], face[:, :, None] - 1 + offsets, face[:, :, None] - offsets)
+    if periodic:
+        cell %= cells
+    else:
+        used &= (cell >= 0) & (cell < cells)  # zero density outside the domain
+    flux = velocity[:, :, None] * coefficient / dx
+    # the flux leaves the cell on the left of the face and enters the cell on its right
+    target = np.broadcast_to(np.stack([(face - 1) % cells, face], axis=-1)[:, :, None, :], (*flux.shape, 2))
+    has_target = np.stack([np.full(faces, periodic) | (face[:, 0] >= 1), face[:, 0] < cells], axis=-1)
+    keep = used[..., None] & has_target[:, None, None, :]
+    values = np.stack([-flux, flux], axis=-1)
+    columns = np.broadcast_to(cell[..., None], values.shape)
+    return sp.csr_matrix((values[keep], (target[keep], columns[keep])), shape=(cells, cells))
