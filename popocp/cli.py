@@ -9,6 +9,7 @@ shows its traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import itertools
 import os
 import sys
@@ -237,23 +238,26 @@ def _load(args):
 def _solve(args) -> int:
     from popocp.io import read_controls
     from popocp.optimize.solve import solve
+    from popocp.plotting.background import figure_process
     from popocp.plotting.figures import preload as preload_pyplot
 
     problem = _load(args)
     directory = output_directory(args.output, Path("runs") / problem.name)
-    if not args.no_figures:
-        preload_pyplot()
     guess = None
     if args.guess is not None:
         guess = read_controls(args.guess, problem)
-    result = solve(
-        problem,
-        args.method,
-        guess=guess,
-        verbose=not args.quiet,
-        announce=_announce,
-    )
-    result.save(directory, figures=not args.no_figures)
+    drawer = None if args.no_figures else figure_process()  # pyplot loads in its process while this one solves
+    if drawer is None and not args.no_figures:
+        preload_pyplot()
+    with drawer or contextlib.nullcontext():
+        result = solve(
+            problem,
+            args.method,
+            guess=guess,
+            verbose=not args.quiet,
+            announce=_announce,
+        )
+        result.save(directory, figures=not args.no_figures, drawer=drawer)
     if args.animation:
         from popocp.plotting.animation import save_gif
 

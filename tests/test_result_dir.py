@@ -93,6 +93,47 @@ def test_an_interrupted_save_leaves_nothing(result, tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.fixture(scope="module")
+def drawer():
+    from popocp.plotting.background import FigureProcess
+
+    with FigureProcess() as process:
+        yield process
+
+
+def test_figures_drawn_by_a_second_process_are_the_same_files(result, tmp_path, drawer):
+    here, there = result.save(tmp_path / "here"), result.save(tmp_path / "there", drawer=drawer)
+    for name in ("controls.png", "density.png", "controls.csv", "density.npz", "spec.yaml", "summary.json"):
+        assert (here / name).read_bytes() == (there / name).read_bytes(), name
+    assert "controls.png" in json.loads((there / "summary.json").read_text())["files"]
+
+
+def test_an_interrupted_save_waits_for_the_figure_process_and_leaves_nothing(result, tmp_path, monkeypatch, drawer):
+    """The worker draws into the staging directory: it is removed only once the worker is done with it."""
+
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("popocp.optimize.result.write_npz", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        result.save(tmp_path / "r", drawer=drawer)
+    drawer.submit(int).result()  # the one worker takes its tasks in order: the figures are done now
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_problem_pickles_as_its_spec(result):
+    import pickle
+
+    problem = popocp.load(PAPER_SPEC, [*COARSE, "epsilon=1e-3"])
+    back = pickle.loads(pickle.dumps(problem))
+    assert back.sha256 == problem.sha256 and back.source == problem.source and back.lines == problem.lines
+    assert back.objective.epsilon == 1e-3 and back.discretization == problem.discretization
+    assert popocp.evaluate(back, result.controls).J == popocp.evaluate(problem, result.controls).J
+    again = pickle.loads(pickle.dumps(result))
+    np.testing.assert_array_equal(again.rho, result.rho)
+    assert again.summary() == result.summary()
+
+
 @pytest.mark.parametrize("name", ["controls.csv", "density.npz", "spec.yaml"])
 def test_a_missing_file_is_an_incomplete_directory(saved, name):
     (saved / name).unlink()

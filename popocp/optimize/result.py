@@ -42,6 +42,8 @@ if TYPE_CHECKING:
     from matplotlib.animation import FuncAnimation
     from matplotlib.figure import Figure
 
+    from popocp.plotting.background import FigureProcess
+
 
 def problem_and_controls(source: Result | Problem, controls: np.ndarray | None) -> tuple[Problem, np.ndarray]:
     """``(problem, controls)`` of a Result, or of a Problem with the ``controls`` given for it.
@@ -222,23 +224,44 @@ class Result:
 
         return tracking(self.problem, self.rho[:, -1, :])
 
-    def save(self, directory: str | Path, figures: bool = True) -> Path:
+    def save(self, directory: str | Path, figures: bool = True, drawer: FigureProcess | None = None) -> Path:
         """Write the result directory: all of its files appear at once, or none (:func:`popocp.io.write_directory`).
 
         The files are ``summary.json``, ``controls.csv``, ``density.npz``, ``spec.yaml``, ``cost_history.csv``
         for the indirect method, and the PNG figures. An existing result directory is replaced; any other
         non-empty directory is refused (a :class:`SpecError`). ``summary.json`` records the SHA-256 of every
         other file under ``files``, which :meth:`load` checks. Returns ``directory``.
+
+        With a ``drawer`` (:class:`popocp.plotting.background.FigureProcess`) the figures are drawn in its
+        process while this one writes the other files; the files are the same.
         """
 
         def write(staging: Path) -> None:
-            self._write_files(staging, figures)
+            self._write_files(staging, figures, drawer)
             write_json(staging / "summary.json", {**self.summary(), "files": file_hashes(staging)})
 
         return write_directory(Path(directory), "summary.json", write)
 
-    def _write_files(self, directory: Path, figures: bool) -> None:
-        """Every file of the result directory but ``summary.json``."""
+    def _write_files(self, directory: Path, figures: bool, drawer: FigureProcess | None = None) -> None:
+        """Every file of the result directory but ``summary.json``; the figures by ``drawer`` if given."""
+        from popocp.plotting import figures as plots
+
+        if not figures or drawer is None:
+            self._write_data(directory)
+            if figures:
+                plots.save_figures(self, directory)
+            return
+        import concurrent.futures
+
+        drawn = drawer.submit(plots.save_figures, self, directory)
+        try:
+            self._write_data(directory)
+            drawn.result()  # the worker's error, if any, is raised here
+        finally:  # on an error or Ctrl-C the caller removes `directory`: not before the worker is done with it
+            concurrent.futures.wait([drawn])
+
+    def _write_data(self, directory: Path) -> None:
+        """The files of the result directory but ``summary.json`` and the figures."""
         spec = {k: v for k, v in self.problem.data.items() if k != "initial_guess"}
         write_atomic(
             directory / "spec.yaml",
@@ -261,10 +284,6 @@ class Result:
             rows = ["iteration,J,J_eps", *(f"{k},{J:.17g},{Je:.17g}" for k, (J, Je) in enumerate(self.cost_history))]
             write_atomic(directory / "cost_history.csv", "\n".join(rows) + "\n")
         write_npz(directory / "density.npz", **arrays)
-        if figures:
-            from popocp.plotting import figures as plots
-
-            plots.save_figures(self, directory)
 
     @classmethod
     def load(cls, directory: str | Path) -> Result:

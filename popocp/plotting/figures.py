@@ -60,10 +60,10 @@ def preload() -> None:
     """
     import threading
 
-    threading.Thread(target=_import_quietly, args=(PYPLOT,), daemon=True).start()
+    threading.Thread(target=import_quietly, args=(PYPLOT,), daemon=True).start()
 
 
-def _import_quietly(name: str) -> None:
+def import_quietly(name: str) -> None:
     """Import ``name`` ahead of its use, ignoring a failure (see :func:`preload`)."""
     import contextlib
     import importlib

@@ -445,6 +445,13 @@ class Problem:
         """A copy with ``key.path`` settings applied and validated, e.g. ``{"discretization.cells": 200}``."""
         return build_problem(apply_overrides(dict(self.data), settings), self.source, self.lines)
 
+    def __reduce__(self) -> tuple[Any, ...]:
+        """Pickled as its spec: unpickling validates ``data`` again (:func:`build_problem`), in a few milliseconds.
+
+        The expressions of a problem are compiled into functions, which do not pickle; its spec does.
+        """
+        return build_problem, (dict(self.data), self.source, dict(self.lines))
+
     def error(self, path: Iterable[str | int], message: str) -> SpecError:
         """A :class:`SpecError` about the spec key ``path``, at its line in the spec file (if known)."""
         return failure(self.source, self.lines)(path, message)
