@@ -153,6 +153,9 @@ def repeated(job: dict, repeats: int, threads: int = 1) -> dict:
 
 def paper_cases(repeats: int) -> list[dict]:
     rows = []
+    for label, settings in (("single start", SINGLE), ("spec multi-start (3 starts)", [])):  # the command itself
+        job = {"kind": "cli", "spec": SPEC, "settings": settings}
+        rows.append({"case": f"paper, popocp solve, {label}", **repeated(job, repeats)})
     for method in ("direct", "indirect"):
         for label, settings in (("single start", SINGLE), ("spec multi-start (3 starts)", [])):
             job = {"kind": "solve", "spec": SPEC, "settings": settings, "method": method, "write": True}
@@ -392,18 +395,16 @@ def targets(rows: list[dict], reference: float | None) -> list[str]:
             f"(solve {direct['solve_s']:.2f} s): **{verdict}**; stretch ≤ 2 s: "
             f"{'met' if direct['wall_s'] <= 2 else 'missed'}."
         )
-    if direct and "wall_s" in direct:
-        verdict = "met" if direct["wall_s"] <= 3 else f"missed by {direct['wall_s'] - 3:.1f} s"
+    command = by_case.get("paper, popocp solve, single start")
+    if command and "wall_s" in command:
+        verdict = "met" if command["wall_s"] <= 3 else f"missed by {command['wall_s'] - 3:.1f} s"
         out.append(
             f"- Restructuring target, `popocp solve` with one start end-to-end ≤ 3 s: "
-            f"{direct['wall_s']:.2f} s: **{verdict}**."
+            f"{command['wall_s']:.2f} s (the command, figures drawn beside the solve): **{verdict}**."
         )
-    multistart = by_case.get("paper, direct, spec multi-start (3 starts)")
+    multistart = by_case.get("paper, popocp solve, spec multi-start (3 starts)")
     if multistart and "wall_s" in multistart:
-        out.append(
-            f"  The README's command runs the spec's three starts: {multistart['wall_s']:.2f} s end-to-end "
-            f"(solve {multistart['solve_s']:.2f} s)."
-        )
+        out.append(f"  The README's command runs the spec's three starts: {multistart['wall_s']:.2f} s end-to-end.")
     profiles = [r for r in rows if r["case"] == "profile, direct" and "ipopt_s" in r]
     profile = next(
         (r for r in profiles if direct and r["cells"] == direct.get("cells")), profiles[0] if profiles else None

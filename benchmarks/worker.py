@@ -12,6 +12,9 @@ from pathlib import Path
 
 def main() -> None:
     job = json.loads(sys.argv[1])
+    if job["kind"] == "cli":
+        print(json.dumps(command(job)))
+        return
     clock = time.perf_counter()
     import popocp
 
@@ -87,6 +90,22 @@ def main() -> None:
         )
     out["peak_memory_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(json.dumps(out))
+
+
+def command(job: dict) -> dict:
+    """``popocp solve`` as a user runs it (this process is the command's), its output to /dev/null; J from its files."""
+    import contextlib
+    import os
+
+    from popocp.cli import main as popocp
+
+    with tempfile.TemporaryDirectory() as directory:
+        arguments = ["solve", job["spec"], *(f"--set={s}" for s in job.get("settings", [])), "-o", f"{directory}/run"]
+        with open(os.devnull, "w") as sink, contextlib.redirect_stdout(sink):
+            code = popocp(arguments)
+        summary = json.loads(Path(directory, "run", "summary.json").read_text())
+    out = {key: summary[key] for key in ("iterations", "J", "J_eps", "J_fine", "status")}
+    return {**out, "exit": code, "cells": summary["grid"]["cells"], "starts": len(summary["starts"])}
 
 
 def profile(problem) -> dict:
