@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
+import popocp
 from popocp.discretize import kernels
 from popocp.discretize.kernels import CSR
 from popocp.discretize.operators import GeneratorFamily
@@ -131,17 +132,21 @@ def test_generator_against_the_assembled_matrix(path):
         np.testing.assert_allclose(generator.along(block), np.array([d @ block for d in directions]), atol=1e-14)
 
 
-@pytest.mark.parametrize("profiled", [False, True], ids=["uniform", "zones"])
-def test_a_batch_of_generators_acts_as_each_generator_on_its_slice(profiled, path):
-    """``family.at(U)`` for ``(B, C)`` controls: slice b of ``(N*M, B, k)`` goes through ``A(u_b)``, exactly."""
+@pytest.mark.parametrize("kind", ["uniform", "zones", "noise"])
+def test_a_batch_of_generators_acts_as_each_generator_on_its_slice(kind, path):
+    """``family.at(U)`` for ``(B, C)`` controls: slice b of ``(B, N*M, k)`` goes through ``A(u_b)``, exactly."""
     zoned = [{"from": "a", "to": "b", "rate": "u", "where": "x < 2"}, {"from": "b", "to": "a", "rate": "v"}]
-    problem = two_state_problem(cells=12, intervals=4, **({"transitions": zoned} if profiled else {}))
+    changes = {"transitions": zoned} if kind == "zones" else {}
+    problem = two_state_problem(cells=12, intervals=4, **changes)
+    if kind == "noise":
+        data = {**problem.data, "states": [{**state, "diffusion": 0.05} for state in problem.data["states"]]}
+        problem = popocp.build_problem(data, problem.source)
     disc = problem.discretize()
     family = GeneratorFamily.build(disc, 0.07)
-    assert (family.profiles is not None) == profiled
+    assert (family.profiles is not None) == (kind == "zones") and bool(family.diffusion) == (kind == "noise")
     rng = np.random.default_rng(11)
     controls = rng.uniform(0, 1, size=(5, 2))
-    block = rng.normal(size=(disc.size, 5, 3))
+    block = rng.normal(size=(5, disc.size, 3))
     for transpose in (False, True):
         batch = family.at(controls, transpose)
         assert batch.switching.ndim == 4 and batch.switching.shape[0] == len(controls)
@@ -149,5 +154,5 @@ def test_a_batch_of_generators_acts_as_each_generator_on_its_slice(profiled, pat
         for apply in (lambda a, x: a @ x, lambda a, x: a.step(x), lambda a, x: np.moveaxis(a.along(x), 0, -1)):
             together = apply(batch, block)
             for b, u in enumerate(controls):
-                alone = apply(family.at(u, transpose), np.ascontiguousarray(block[:, b]))
-                np.testing.assert_allclose(together[:, b], alone, rtol=1e-14, atol=1e-15)
+                alone = apply(family.at(u, transpose), block[b])
+                np.testing.assert_allclose(together[b], alone, rtol=1e-14, atol=1e-15)

@@ -128,6 +128,26 @@ class CSR:
             COMPILED_KERNELS[1](rows, cols, columns, self.indptr, self.indices, self.data, x.ravel(), out.ravel())
         return out
 
+    def repeated(self, copies: int) -> CSR:
+        """The block-diagonal matrix of ``copies`` copies of this one: one product for ``copies`` stacked operands."""
+        if copies == 1:
+            return self
+        rows, cols = self.shape
+        nnz = self.data.size
+        index = np.int32 if max(nnz, rows, cols) * copies < 2**31 else np.int64
+        copy = np.arange(copies, dtype=np.int64)[:, None]
+        starts = self.indptr[:-1][None, :] + nnz * copy
+        indices = (self.indices[None, :] + cols * copy).ravel().astype(index)
+        indptr = np.append(starts.ravel(), nnz * copies).astype(index)
+        return CSR(np.tile(self.data, copies), indices, indptr, (rows * copies, cols * copies))
+
+    def leading(self, rows: int) -> CSR:
+        """The leading ``rows × rows`` block as views: of a block-diagonal matrix whose blocks end at ``rows``."""
+        if rows == self.shape[0]:
+            return self
+        end = self.indptr[rows]
+        return CSR(self.data[:end], self.indices[:end], self.indptr[: rows + 1], (rows, rows))
+
     def scaled(self, factor: float) -> CSR:
         """``factor × self``."""
         return self.with_data(factor * self.data)

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -62,12 +62,14 @@ class Generator:
     of columns ``(N*M, k)``.
 
     A *batch* holds the generators of B control values at once (``switching`` ``(B, P, N, N)``,
-    from :meth:`GeneratorFamily.at` with ``(B, C)`` controls) and acts on ``(N*M, B, ...)`` arrays:
-    slice b of axis 1 by ``A(u_b)``. The sweeps across the intervals of one control run as one
-    batch where they do not depend on each other (the derivatives of every interval's step).
+    from :meth:`GeneratorFamily.at` with ``(B, C)`` controls) and acts on ``(B, N*M, ...)`` arrays:
+    slice b by ``A(u_b)``. Its sparse matrices are block diagonal, B copies of the generator's, so
+    that ``T`` acts on every slice in one product and the switching part is one batched N × N
+    product. The sweeps across the intervals of one control run as one batch where they do not
+    depend on each other (the derivatives of every interval's step).
     """
 
-    transport: CSR
+    transport: CSR  # T, or B copies of it on the diagonal for a batch; likewise the other sparse matrices
     scaled_transport: tuple[CSR, ...]  # (h/j) T for j in HORNER
     switching: np.ndarray  # (P, N, N): F_g(u) of every profile group, or their transposes; (B, P, N, N): a batch
     directions: np.ndarray  # (C, P, N, N): G_{c,g}, or their transposes — the derivatives of A in u
@@ -80,46 +82,63 @@ class Generator:
         """Number of discrete states N."""
         return self.switching.shape[-1]
 
+    @property
+    def batch(self) -> int | None:
+        """B for a batch of generators, None for one."""
+        return self.switching.shape[0] if self.switching.ndim == 4 else None
+
+    def _rows(self, x: np.ndarray) -> np.ndarray:
+        """``x`` with the rows of the sparse matrices first: a batch's ``(B, N*M, ...)`` as ``(B*N*M, ...)``."""
+        return x if self.batch is None else x.reshape(-1, *x.shape[2:])
+
     def mix(self, matrix: np.ndarray, x: np.ndarray) -> np.ndarray:
         """``Σ_g (matrix[g] ⊗ diag(d_g)) x`` for ``(P, N, N)`` matrices: ``(matrix[0] ⊗ I) x`` if uniform.
 
-        For a ``(B, P, N, N)`` batch, ``x`` is ``(N*M, B, ...)`` and slice b is mixed by ``matrix[b]``.
+        For a ``(B, P, N, N)`` batch, ``x`` is ``(B, N*M, ...)`` and slice b is mixed by ``matrix[b]``.
         """
-        if matrix.ndim == 4 and matrix.shape[0] == 1:  # a batch of one: no slices to lay out
-            return self.mix(matrix[0], x)
-        if matrix.ndim == 4:  # one batched product over the slices, laid out (B, N, M*k) for it
-            n_cells, batch = x.shape[0] // self.n_states, x.shape[1]
-            slices = x.reshape(self.n_states, n_cells, batch, -1).transpose(2, 0, 1, 3)  # (B, N, M, k)
+        if matrix.ndim == 4:  # one batched product over the slices, each seen as (N, M*k)
+            slices = x.reshape(x.shape[0], self.n_states, -1)
             if self.profiles is None:
-                mixed = np.matmul(matrix[:, 0], slices.reshape(batch, self.n_states, -1))
-            else:
-                mixed = sum(
-                    np.matmul(matrix[:, g], (slices * d[:, None]).reshape(batch, self.n_states, -1))
-                    for g, d in enumerate(self.profiles)
-                )
-            return np.ascontiguousarray(mixed.reshape(slices.shape).transpose(1, 2, 0, 3)).reshape(x.shape)
+                return np.matmul(matrix[:, 0], slices).reshape(x.shape)
+            cells = slices.reshape(x.shape[0], self.n_states, self.profiles.shape[1], -1)
+            mixed = sum(
+                np.matmul(matrix[:, g], (cells * d[:, None]).reshape(slices.shape)) for g, d in enumerate(self.profiles)
+            )
+            return cast("np.ndarray", mixed).reshape(x.shape)
         if self.profiles is None:
             return matrix[0].dot(x.reshape(self.n_states, -1)).reshape(x.shape)  # dot: half the call cost of @ here
         blocks = x.reshape(self.n_states, self.profiles.shape[1], -1)
         return np.einsum("gab,gbmk->amk", matrix, self.profiles[:, None, :, None] * blocks).reshape(x.shape)
 
     def __matmul__(self, x: np.ndarray) -> np.ndarray:
-        return self.transport.multiply_add(x, self.mix(self.switching, x))
+        out = self.mix(self.switching, x)
+        self.transport.multiply_add(self._rows(x), self._rows(out))
+        return out
 
     def along(self, x: np.ndarray) -> np.ndarray:
         """``[B_c x]`` for every control, ``(C, *x.shape)``; the ``B_c`` do not depend on u, nor on a batch."""
         n_controls = self.directions.shape[0]
+        if self.batch is None:
+            if self.profiles is None:
+                mixed = np.matmul(self.directions[:, 0], x.reshape(self.n_states, -1))  # (C, N, M*k)
+            else:
+                blocks = x.reshape(1, self.n_states, self.profiles.shape[1], -1) * self.profiles[:, None, :, None]
+                mixed = np.matmul(self.directions, blocks.reshape(blocks.shape[0], self.n_states, -1)).sum(axis=1)
+            return mixed.reshape(n_controls, *x.shape)
+        slices = x.reshape(x.shape[0], self.n_states, -1)  # (B, N, M*k): every slice by the same B_c
         if self.profiles is None:
-            mixed = np.matmul(self.directions[:, 0], x.reshape(self.n_states, -1))  # (C, N, M*k)
-        else:
-            blocks = x.reshape(1, self.n_states, self.profiles.shape[1], -1) * self.profiles[:, None, :, None]
-            mixed = np.matmul(self.directions, blocks.reshape(blocks.shape[0], self.n_states, -1)).sum(axis=1)
+            mixed = np.matmul(self.directions[:, None, 0], slices[None])  # (C, B, N, M*k)
+        else:  # (B, P, N, M, k): each slice weighted by every group's d_g, then summed over the groups
+            cells = slices.reshape(x.shape[0], 1, self.n_states, self.profiles.shape[1], -1)
+            weighted = (cells * self.profiles[:, None, :, None]).reshape(x.shape[0], -1, *slices.shape[1:])
+            mixed = np.matmul(self.directions[:, None], weighted[None]).sum(axis=2)
         return mixed.reshape(n_controls, *x.shape)
 
     def _stage(self, j: int, y: np.ndarray, x: np.ndarray) -> np.ndarray:
         out = self.mix((self.h / HORNER[j]) * self.switching, y)
         out += x
-        return self.scaled_transport[j].multiply_add(y, out)
+        self.scaled_transport[j].multiply_add(self._rows(y), self._rows(out))
+        return out
 
     def rk4(self, x: np.ndarray) -> np.ndarray:
         """The RK4 polynomial ``T(hA) x`` (:func:`rk4_horner`, the transport pre-scaled by ``h/j``)."""
@@ -128,13 +147,13 @@ class Generator:
     def diffuse_before(self, x: np.ndarray) -> np.ndarray:
         """``E_before x``: the half-step diffusion that opens a step (``x`` itself without noise)."""
         for factor in self.diffusion:
-            x = factor @ x
+            x = (factor @ self._rows(x)).reshape(x.shape)
         return x
 
     def diffuse_after(self, x: np.ndarray) -> np.ndarray:
         """``E_after x``: the half-step diffusion that closes a step (the factors in reverse order)."""
         for factor in reversed(self.diffusion):
-            x = factor @ x
+            x = (factor @ self._rows(x)).reshape(x.shape)
         return x
 
     def step(self, x: np.ndarray) -> np.ndarray:
@@ -146,7 +165,12 @@ class Generator:
 
 @dataclass(frozen=True)
 class GeneratorFamily:
-    """The fixed parts of ``A(u)`` for one discretisation and RK4 step ``h``; :meth:`at` picks a control."""
+    """The fixed parts of ``A(u)`` for one discretisation and RK4 step ``h``; :meth:`at` picks a control.
+
+    Its sparse matrices are stored ``copies`` times on the diagonal, so that a batch of up to ``copies``
+    generators takes its block-diagonal matrices as views (:meth:`CSR.leading`), and one generator the
+    first block.
+    """
 
     transport: CSR
     transport_transpose: CSR
@@ -157,6 +181,7 @@ class GeneratorFamily:
     profiles: np.ndarray | None = None
     diffusion: tuple[CSR, ...] = ()
     diffusion_transpose: tuple[CSR, ...] = ()
+    copies: int = 1
 
     @property
     def per_control(self) -> np.ndarray:
@@ -169,12 +194,15 @@ class GeneratorFamily:
         return self.per_control.shape[0]
 
     @classmethod
-    def build(cls, discretization: Discretization, h: float, speed_scale: ArrayLike | None = None) -> GeneratorFamily:
+    def build(
+        cls, discretization: Discretization, h: float, speed_scale: ArrayLike | None = None, copies: int = 1
+    ) -> GeneratorFamily:
         """From a discretisation's transport, profiles and diffusion and its model's switching matrices (eq. (2)).
 
         ``speed_scale`` ``(N,)`` multiplies every state's velocity. The upwind fluxes are linear in the
         velocity and take their side from its sign only, so the transport of state i scales by ``s_i > 0``
-        exactly: ``T(s) = (diag(s) ⊗ I) T``.
+        exactly: ``T(s) = (diag(s) ⊗ I) T``. ``copies``: the largest batch whose matrices are made now (a
+        larger one makes its own).
         """
         matrix = discretization.transport
         if speed_scale is not None:
@@ -186,32 +214,40 @@ class GeneratorFamily:
         transpose = CSR.of(matrix.T)
         diffusion = discretization.diffusion_half_step(h / 2)
         return cls(
-            transport,
-            transpose,
-            tuple(transport.scaled(h / j) for j in HORNER),
-            tuple(transpose.scaled(h / j) for j in HORNER),
+            transport.repeated(copies),
+            transpose.repeated(copies),
+            tuple(transport.scaled(h / j).repeated(copies) for j in HORNER),
+            tuple(transpose.scaled(h / j).repeated(copies) for j in HORNER),
             discretization.model,
             h,
             discretization.profiles,
-            tuple(CSR.of(f) for f in diffusion),
-            tuple(CSR.of(f.T) for f in diffusion),
+            tuple(CSR.of(f).repeated(copies) for f in diffusion),
+            tuple(CSR.of(f.T).repeated(copies) for f in diffusion),
+            copies,
         )
+
+    def blocks(self, matrix: CSR, copies: int) -> CSR:
+        """``copies`` blocks of one of this family's stacked matrices: views, or made here beyond :attr:`copies`."""
+        size = matrix.shape[0] // self.copies
+        return matrix.leading(copies * size) if copies <= self.copies else matrix.leading(size).repeated(copies)
 
     def at(self, u: np.ndarray, transpose: bool = False) -> Generator:
         """``A(u)`` and its step (or their transposes) for one control value ``u`` (C,), or a batch ``(B, C)``."""
         switching = self.model.switching_matrix(u)
-        if transpose:
-            return Generator(
-                self.transport_transpose,
-                self.scaled_transpose,
-                np.swapaxes(switching, -1, -2),
-                self.per_control.transpose(0, 1, 3, 2),
-                self.h,
-                self.profiles,
-                self.diffusion_transpose,
-            )
+        copies = 1 if switching.ndim == 3 else switching.shape[0]  # a batch's sparse matrices: block diagonal
+        transport, scaled, diffusion = (
+            (self.transport_transpose, self.scaled_transpose, self.diffusion_transpose)
+            if transpose
+            else (self.transport, self.scaled, self.diffusion)
+        )
         return Generator(
-            self.transport, self.scaled, switching, self.per_control, self.h, self.profiles, self.diffusion
+            self.blocks(transport, copies),
+            tuple(self.blocks(matrix, copies) for matrix in scaled),
+            np.swapaxes(switching, -1, -2) if transpose else switching,
+            self.per_control.transpose(0, 1, 3, 2) if transpose else self.per_control,
+            self.h,
+            self.profiles,
+            tuple(self.blocks(matrix, copies) for matrix in diffusion),
         )
 
 
@@ -219,8 +255,8 @@ def casadi_interval_map(family: GeneratorFamily, steps: int) -> Any:
     """CasADi SX function ``Φ(ρ, u)``: ``steps`` steps (:meth:`Generator.step`) across one control interval."""
     import casadi as ca
 
-    transport = family.transport.to_casadi()
-    diffusion = [factor.to_casadi() for factor in family.diffusion]
+    transport = family.blocks(family.transport, 1).to_casadi()
+    diffusion = [family.blocks(factor, 1).to_casadi() for factor in family.diffusion]
     constant, per_control = family.model.switching_matrices
     n_states = constant.shape[-1]
     size = transport.size1()

@@ -95,7 +95,9 @@ class ReducedProblem:
     @cached_property
     def operators(self) -> GeneratorFamily:
         """The generator ``A(u)`` of the RK4 step ``h``."""
-        return GeneratorFamily.build(self.discretization, self.h, self.speed_scale)
+        size, n_controls = self.discretization.size, self.discretization.model.n_controls
+        copies = min(self.intervals, max(_batch_width(n) for n in _batch_numbers(size, self.steps, n_controls)))
+        return GeneratorFamily.build(self.discretization, self.h, self.speed_scale, copies)
 
     def at(self, controls: np.ndarray) -> Point:
         """The problem at one control: its sweeps run once, when first needed."""
@@ -176,9 +178,9 @@ class ReducedProblem:
         operators = self.operators
         n_states = self.discretization.model.n_states
         out = np.empty((self.intervals, operators.n_controls))
-        for batch in _batches(self.intervals, 2 * states.shape[1] * (self.steps + 4)):
+        for batch in _batches(self.intervals, _batch_numbers(states.shape[1], self.steps, operators.n_controls)[0]):
             a, a_t = operators.at(controls[batch]), operators.at(controls[batch], transpose=True)
-            rho, p = _columns(states[batch]), _columns(costates[batch.start + 1 : batch.stop + 1])
+            rho, p = states[batch], costates[batch.start + 1 : batch.stop + 1]  # (B, N*M): the layout of a batch
             inner: float | np.ndarray = 0.0
             for x, q in zip(_chain(a, rho, self.steps), _chain(a_t, p, self.steps)[::-1]):
                 # qᵀ ∂(E T E) x = (Eᵀ q)ᵀ ∂T (E x): the diffusion does not depend on u
@@ -307,15 +309,13 @@ class Point:
         """
         problem, controls, states, costates = self.problem, self.controls, self.states, self.costates
         operators, steps = problem.operators, problem.steps
-        n_controls = operators.n_controls
-        pairs = n_controls * (n_controls + 1) // 2
-        for batch in _batches(problem.intervals, 3 * states.shape[1] * (1 + n_controls + pairs)):
+        for batch in _batches(problem.intervals, _batch_numbers(states.shape[1], steps, operators.n_controls)[1]):
             ahead = costates[batch.start + 1 : batch.stop + 1]
-            _, firsts, seconds = _rk4_derivatives(operators.at(controls[batch]), _columns(states[batch]), steps, True)
-            _, q, _ = _rk4_derivatives(operators.at(controls[batch], transpose=True), _columns(ahead), steps)
-            diagonal = np.einsum("ln,nlp->lp", ahead, cast("np.ndarray", seconds))
+            _, firsts, seconds = _rk4_derivatives(operators.at(controls[batch]), states[batch], steps, True)
+            _, q, _ = _rk4_derivatives(operators.at(controls[batch], transpose=True), ahead, steps)
+            diagonal = np.einsum("ln,lnp->lp", ahead, cast("np.ndarray", seconds))
             for i in range(batch.stop - batch.start):
-                yield firsts[:, i], q[:, i], diagonal[i]
+                yield firsts[i], q[i], diagonal[i]
 
 
 class LastPoint:
@@ -347,16 +347,23 @@ def _symmetric(matrix: np.ndarray) -> np.ndarray:
 BATCH_NUMBERS = 2**16
 
 
+def _batch_numbers(size: int, steps: int, n_controls: int) -> tuple[int, int]:
+    """Numbers per interval in the batches of :meth:`ReducedProblem.switching_integrals` and of the Hessian's
+    step derivatives: ``2 N*M (n + 4)`` (the states and costates at every step, and four powers of each) and
+    ``3 N*M (1 + C + C(C+1)/2)`` (a state, its first and second derivatives, in three arrays)."""
+    return 2 * size * (steps + 4), 3 * size * (1 + n_controls + n_controls * (n_controls + 1) // 2)
+
+
+def _batch_width(numbers_per_interval: int) -> int:
+    """Intervals in a batch of :data:`BATCH_NUMBERS` numbers (at least one)."""
+    return max(1, BATCH_NUMBERS // max(1, numbers_per_interval))
+
+
 def _batches(intervals: int, numbers_per_interval: int) -> Iterator[slice]:
     """Consecutive slices of the K intervals of at most :data:`BATCH_NUMBERS` numbers each (at least one interval)."""
-    width = max(1, BATCH_NUMBERS // max(1, numbers_per_interval))
+    width = _batch_width(numbers_per_interval)
     for start in range(0, intervals, width):
         yield slice(start, min(start + width, intervals))
-
-
-def _columns(rows: np.ndarray) -> np.ndarray:
-    """``(B, N*M)`` states of B intervals as the ``(N*M, B)`` columns a batch of generators acts on."""
-    return np.ascontiguousarray(rows.T)
 
 
 def _chain(a: Generator, x: np.ndarray, steps: int) -> list[np.ndarray]:
@@ -372,7 +379,7 @@ def _derivative_pairing(
 ) -> np.ndarray:
     """``S`` (K, P, N, N) with ``q_kᵀ ∂T x_k = Σ_gab G[g, a, b] S[k, g, a, b]`` for every ``B = Σ_g G_g ⊗ diag(d_g)``.
 
-    ``x`` and ``q`` are ``(N*M, K)``: one column per interval k of the batch ``a``.
+    ``x`` and ``q`` are ``(K, N*M)``: one row per interval k of the batch ``a``.
     ``T(hA) = Σ_{m≤4} (hA)^m / m!``, so ``∂T = Σ_m h^m/m! Σ_{i+j=m−1} A^j B A^i`` and
     ``qᵀ ∂T x = Σ_{i+j≤3} h^{i+j+1}/(i+j+1)! ((Aᵀ)^j q)ᵀ B (A^i x)``. With ``B = G ⊗ I``
     (a control acts on the states cell by cell), ``vᵀ B w = Σ_ab G[a, b] (V Wᵀ)[a, b]``
@@ -384,19 +391,14 @@ def _derivative_pairing(
         powers.append(a @ powers[-1])
         adjoint_powers.append(a_t @ adjoint_powers[-1])
     coefficient = [h ** (m + 1) / math.factorial(m + 1) for m in range(4)]
-    profiles = np.ones((1, x.shape[0] // n_states)) if a.profiles is None else a.profiles
-    out = np.zeros((x.shape[1], profiles.shape[0], n_states, n_states))
+    profiles = np.ones((1, x.shape[1] // n_states)) if a.profiles is None else a.profiles
+    out = np.zeros((x.shape[0], profiles.shape[0], n_states, n_states))
     for i, power in enumerate(powers):
         weight = cast("np.ndarray", sum(coefficient[i + j] * adjoint_powers[j] for j in range(4 - i)))
-        rows, cells = _state_by_cell(weight, n_states), _state_by_cell(power, n_states)  # (K, N, M)
+        rows, cells = weight.reshape(len(weight), n_states, -1), power.reshape(len(power), n_states, -1)  # (K, N, M)
         for g, d in enumerate(profiles):
             out[:, g] += rows @ (cells if a.profiles is None else cells * d).transpose(0, 2, 1)
     return out
-
-
-def _state_by_cell(columns: np.ndarray, n_states: int) -> np.ndarray:
-    """``(N*M, K)`` columns as K contiguous state-by-cell matrices ``(K, N, M)``."""
-    return np.ascontiguousarray(columns.T).reshape(columns.shape[1], n_states, -1)
 
 
 def _rk4_derivatives(
@@ -404,7 +406,7 @@ def _rk4_derivatives(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """``P x`` and its first (and second) derivatives in the controls, ``P = T(h A(u))^n``.
 
-    ``a`` is a batch of B generators (or one) and ``x`` ``(N*M, B)`` (or ``(N*M,)``). The derivatives of
+    ``a`` is a batch of B generators (or one) and ``x`` ``(B, N*M)`` (or ``(N*M,)``). The derivatives of
     ``A`` (or of ``Aᵀ`` when ``a`` is a transpose) in the controls are ``a.along``. Returns
     ``(P x, D, S)`` with ``D[..., c] = ∂_c P x`` and ``S[..., j] = ∂_c ∂_d P x`` for the pairs
     ``c ≤ d`` in ``numpy.triu_indices`` order (None unless ``second``), each with the shape of ``x``
