@@ -14,6 +14,9 @@ import yaml
 
 import popocp
 
+if "PYTEST_XDIST_WORKER" in os.environ:  # one worker process per core: a Hessian on more threads only competes
+    os.environ.setdefault("POPOCP_NUM_THREADS", "1")
+
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_SPEC = ROOT / "problems" / "milutinovic_lima_2006.yaml"
 #: The density-control specs under problems/ (the platoon_*.yaml files are platoon scenarios).

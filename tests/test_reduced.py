@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import casadi as ca
 import numpy as np
+import pytest
 
 from popocp.discretize.operators import casadi_interval_map
 from popocp.optimize.solve import reduced_problem
@@ -79,3 +80,55 @@ def test_discrete_duality_pairing_is_constant():
     controls = np.random.default_rng(6).uniform(0, 1, size=(problem.intervals, 2))
     pairing = np.sum(reduced.adjoint(controls) * reduced.forward(controls), axis=1)
     np.testing.assert_allclose(pairing, pairing[-1], rtol=1e-12)
+
+
+def _variant(kind: str):
+    """The two-state problem with zones, noise, several RK4 steps per interval or a running term."""
+    import popocp
+
+    problem = two_state_problem(cells=24, intervals=9)
+    data = {**problem.data}
+    if kind == "zones":
+        data["transitions"] = [
+            {"from": "a", "to": "b", "rate": "u", "where": "x < 2"},
+            {"from": "b", "to": "a", "rate": "v"},
+        ]
+    elif kind == "noise":
+        data["states"] = [{**state, "diffusion": 0.02} for state in data["states"]]
+    elif kind == "steps":
+        data["transcription"] = {"steps_per_interval": 3}
+    elif kind == "running":
+        data["objective"] = {"running": {"weight": {"b": "exp(-(x-2)**2)"}}, "terminal": {"weight": {"b": "x"}}}
+    return popocp.build_problem(data, "two_state.yaml")
+
+
+@pytest.mark.parametrize("kind", ["uniform", "zones", "noise", "steps", "running"])
+def test_the_hessian_on_several_threads_is_the_one_thread_hessian_bit_for_bit(kind, monkeypatch):
+    """Column groups of one column, on two and three threads: every group steps its columns on its own."""
+    from popocp.optimize import reduced as reduced_module
+
+    problem = _variant(kind)
+    reduced = reduced_problem(problem)
+    controls = np.random.default_rng(8).uniform(0.1, 0.9, size=(problem.intervals, 2))
+    with reduced_module.use_threads(1):
+        alone = reduced.hessian(controls)
+    monkeypatch.setattr(reduced_module, "THREAD_COLUMNS", 1)
+    assert len(reduced_module._groups(problem.intervals * 2, 3)) == 3
+    for threads in (2, 3):
+        with reduced_module.use_threads(threads):
+            assert reduced_module.hessian_threads() == threads
+            np.testing.assert_array_equal(reduced.hessian(controls), alone)
+
+
+def test_the_threads_of_a_hessian(monkeypatch):
+    from popocp.optimize import reduced as reduced_module
+
+    monkeypatch.setenv(reduced_module.THREADS_VARIABLE, "3")
+    assert reduced_module.hessian_threads() == 3
+    with reduced_module.use_threads(0):
+        assert reduced_module.hessian_threads() == 1
+    monkeypatch.setenv(reduced_module.THREADS_VARIABLE, "many")  # not a count: the CPUs decide
+    assert 1 <= reduced_module.hessian_threads() <= reduced_module.DEFAULT_THREADS
+    assert reduced_module._groups(10, 4) == [slice(0, 10)]  # fewer than THREAD_COLUMNS per group: one
+    groups = reduced_module._groups(100, 3)
+    assert [g.stop - g.start for g in groups] == [33, 34, 33] and groups[0].start == 0 and groups[-1].stop == 100

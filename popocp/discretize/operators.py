@@ -140,9 +140,27 @@ class Generator:
         self.scaled_transport[j].multiply_add(self._rows(y), self._rows(out))
         return out
 
-    def rk4(self, x: np.ndarray) -> np.ndarray:
-        """The RK4 polynomial ``T(hA) x`` (:func:`rk4_horner`, the transport pre-scaled by ``h/j``)."""
-        return rk4_horner(x, self._stage)
+    def rk4(self, x: np.ndarray, work: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """The RK4 polynomial ``T(hA) x`` (:func:`rk4_horner`, the transport pre-scaled by ``h/j``).
+
+        With ``work``, two C-ordered arrays of the shape of ``x``, one generator of a uniform model steps a
+        block of columns without allocating: stage j writes into ``work[j % 2]`` (it reads what stage j − 1
+        wrote into the other), so the result is ``work[1]``. The numbers are the same.
+        """
+        if work is None or self.batch is not None or self.profiles is not None:
+            return rk4_horner(x, self._stage)
+
+        def stage(j: int, y: np.ndarray, start: np.ndarray) -> np.ndarray:
+            out = work[j % 2]
+            np.dot(
+                (self.h / HORNER[j]) * self.switching[0],
+                y.reshape(self.n_states, -1),
+                out=out.reshape(self.n_states, -1),
+            )
+            out += start
+            return self.scaled_transport[j].multiply_add(y, out)
+
+        return rk4_horner(x, stage)
 
     def diffuse_before(self, x: np.ndarray) -> np.ndarray:
         """``E_before x``: the half-step diffusion that opens a step (``x`` itself without noise)."""
@@ -156,11 +174,14 @@ class Generator:
             x = (factor @ self._rows(x)).reshape(x.shape)
         return x
 
-    def step(self, x: np.ndarray) -> np.ndarray:
-        """One step ``E_after T(hA) E_before x`` (Strang splitting; ``T(hA) x`` without noise)."""
+    def step(self, x: np.ndarray, work: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """One step ``E_after T(hA) E_before x`` (Strang splitting; ``T(hA) x`` without noise).
+
+        ``work`` as in :meth:`rk4`; without noise the result may then be ``work[1]``.
+        """
         if not self.diffusion:
-            return self.rk4(x)
-        return self.diffuse_after(self.rk4(self.diffuse_before(x)))
+            return self.rk4(x, work)
+        return self.diffuse_after(self.rk4(self.diffuse_before(x), work))
 
 
 @dataclass(frozen=True)

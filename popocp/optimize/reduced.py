@@ -38,11 +38,16 @@ adjoint sweep.
 
 from __future__ import annotations
 
+import itertools
 import math
-from collections.abc import Iterator
+import os
+from collections.abc import Callable, Iterator
+from concurrent.futures import Executor
+from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import cast
+from typing import Any, cast
 
 import numpy as np
 
@@ -259,7 +264,16 @@ class Point:
         return self.J, self.J_eps, self.gradient
 
     def hessian(self) -> np.ndarray:
-        """Exact ``∂²J^ε/∂u²``, shape ``(K*C, K*C)`` with index ``k*C + c``."""
+        """Exact ``∂²J^ε/∂u²``, shape ``(K*C, K*C)`` with index ``k*C + c``.
+
+        The sensitivity columns step through ``P(u_l)`` in up to :func:`hessian_threads` groups, each on
+        a thread of its own (the sparse and dense products release the GIL); a column's numbers do not
+        depend on its group.
+        """
+        with _threads(hessian_threads()) as pool:
+            return self._hessian(pool)
+
+    def _hessian(self, pool: ThreadPool) -> np.ndarray:
         problem, controls = self.problem, self.controls
         operators = problem.operators
         n_controls = operators.n_controls
@@ -267,9 +281,10 @@ class Point:
         states = self.states
         hessian = np.zeros((size, size))
         sensitivities = np.zeros((states.shape[1], size))  # column (k, c): ∂ρ_l/∂u_{k,c}
+        buffers = [np.empty((3, sensitivities.size)) for _ in range(pool.threads)]  # per group: its columns, work
         rows, cols = np.triu_indices(n_controls)
         objective = problem.objective
-        for l, (u, (firsts, q, second)) in enumerate(zip(controls, self._step_derivatives())):  # noqa: E741 (l: S_l)
+        for l, (u, (firsts, q, second)) in enumerate(zip(controls, self._step_derivatives(pool))):  # noqa: E741 (l: S_l)
             a = operators.at(u)
             done = l * n_controls
             if objective.running and done:  # c_l S_lᵀ ∇²φ S_l; S_l is zero beyond the first l intervals
@@ -286,10 +301,7 @@ class Point:
                 cross = sensitivities[:, :done].T @ q  # (done, C)
                 hessian[:done, block] = cross
                 hessian[block, :done] = cross.T
-                previous = np.ascontiguousarray(sensitivities[:, :done])
-                for _ in range(problem.steps):
-                    previous = a.step(previous)
-                sensitivities[:, :done] = previous
+                pool.run(_step_columns, a, sensitivities, problem.steps, buffers, _groups(done, pool.threads))
             sensitivities[:, block] = firsts
         curvature = objective.terminal_curvature(states[-1], sensitivities)  # sensitivities: ∂ρ_K/∂u
         if objective.running:
@@ -301,21 +313,29 @@ class Point:
         hessian[np.diag_indices(size)] -= problem.objective.control_hessian_diagonal()
         return hessian
 
-    def _step_derivatives(self) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    def _step_derivatives(self, pool: ThreadPool) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Per interval l, in order: ``∂_c P(u_l) ρ_l`` and ``∂_c P(u_l)ᵀ p_{l+1}`` ``(N*M, C)``, and
         ``p_{l+1}ᵀ ∂_c ∂_d P(u_l) ρ_l`` for the pairs ``c ≤ d`` of ``numpy.triu_indices``.
 
-        They do not depend on each other, so they are computed in batches of intervals (:func:`_batches`).
+        They do not depend on each other, so they are computed in batches of intervals (:func:`_batches`),
+        one after another, or all at once on the threads of ``pool``.
         """
+        problem = self.problem
+        numbers = _batch_numbers(self.states.shape[1], problem.steps, problem.operators.n_controls)[1]
+        batches = list(_batches(problem.intervals, numbers))
+        done = pool.map(self._batch_derivatives, batches) if pool.threads > 1 else map(self._batch_derivatives, batches)
+        for batch in done:
+            yield from batch
+
+    def _batch_derivatives(self, batch: slice) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """:meth:`_step_derivatives` of the intervals in ``batch``."""
         problem, controls, states, costates = self.problem, self.controls, self.states, self.costates
         operators, steps = problem.operators, problem.steps
-        for batch in _batches(problem.intervals, _batch_numbers(states.shape[1], steps, operators.n_controls)[1]):
-            ahead = costates[batch.start + 1 : batch.stop + 1]
-            _, firsts, seconds = _rk4_derivatives(operators.at(controls[batch]), states[batch], steps, True)
-            _, q, _ = _rk4_derivatives(operators.at(controls[batch], transpose=True), ahead, steps)
-            diagonal = np.einsum("ln,lnp->lp", ahead, cast("np.ndarray", seconds))
-            for i in range(batch.stop - batch.start):
-                yield firsts[i], q[i], diagonal[i]
+        ahead = costates[batch.start + 1 : batch.stop + 1]
+        _, firsts, seconds = _rk4_derivatives(operators.at(controls[batch]), states[batch], steps, True)
+        _, q, _ = _rk4_derivatives(operators.at(controls[batch], transpose=True), ahead, steps)
+        diagonal = np.einsum("ln,lnp->lp", ahead, cast("np.ndarray", seconds))
+        return [(firsts[i], q[i], diagonal[i]) for i in range(batch.stop - batch.start)]
 
 
 class LastPoint:
@@ -335,6 +355,106 @@ class LastPoint:
         if self._point is None or self._point.controls.tobytes() != controls.tobytes():
             self._point = self.problem.at(controls)
         return self._point
+
+
+#: The environment variable that caps the threads of a Hessian (:func:`hessian_threads`).
+THREADS_VARIABLE = "POPOCP_NUM_THREADS"
+
+#: The fewest sensitivity columns a thread steps: fewer cost more in handing over than they save.
+THREAD_COLUMNS = 32
+
+_THREADS: ContextVar[int | None] = ContextVar("popocp_hessian_threads", default=None)
+
+
+#: The most threads a Hessian takes by default (the GIL keeps more from helping much).
+DEFAULT_THREADS = 8
+
+
+def hessian_threads() -> int:
+    """The threads a Hessian uses: :func:`use_threads`'s, else ``POPOCP_NUM_THREADS``, else this process's CPUs (≤ 8).
+
+    A task on a Dask worker runs with one (:mod:`popocp.studies.executor`): the workers are the parallelism.
+    """
+    chosen = _THREADS.get()
+    if chosen is not None:
+        return chosen
+    value = os.environ.get(THREADS_VARIABLE, "").strip()
+    if value.isdigit() and int(value) > 0:
+        return int(value)
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return min(cpus, DEFAULT_THREADS)
+
+
+@contextmanager
+def use_threads(threads: int) -> Iterator[None]:
+    """Let the Hessians computed in this context use ``threads`` threads (at least one)."""
+    token = _THREADS.set(max(1, threads))
+    try:
+        yield
+    finally:
+        _THREADS.reset(token)
+
+
+class ThreadPool:
+    """Runs one function on groups of work: the first group in this thread, the others on ``threads − 1`` more."""
+
+    def __init__(self, threads: int, executor: Executor | None):
+        self.threads, self._executor = threads, executor
+
+    def run(self, function: Callable[..., None], *arguments: Any) -> None:
+        """``function(*arguments[:-1], i, group)`` for every group i of ``arguments[-1]``; returns when all are done."""
+        *fixed, groups = arguments
+        executor = self._executor
+        others = [executor.submit(function, *fixed, i, g) for i, g in enumerate(groups) if i] if executor else []
+        function(*fixed, 0, groups[0])
+        for other in others:
+            other.result()
+
+    def map(self, function: Callable[[Any], Any], items: list[Any]) -> list[Any]:
+        """``[function(item) for item in items]``, every other item on the other threads, all done on return."""
+        if self._executor is None:
+            return [function(item) for item in items]
+        others = {i: self._executor.submit(function, item) for i, item in enumerate(items) if i % self.threads}
+        here = {i: function(item) for i, item in enumerate(items) if not i % self.threads}
+        return [here[i] if i in here else others[i].result() for i in range(len(items))]
+
+
+@contextmanager
+def _threads(threads: int) -> Iterator[ThreadPool]:
+    if threads <= 1:
+        yield ThreadPool(1, None)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(threads - 1) as executor:
+        yield ThreadPool(threads, executor)
+
+
+def _groups(columns: int, threads: int) -> list[slice]:
+    """The first ``columns`` columns in up to ``threads`` slices of at least :data:`THREAD_COLUMNS` (one at least)."""
+    parts = max(1, min(threads, columns // THREAD_COLUMNS))
+    edges = np.linspace(0, columns, parts + 1).round().astype(int)
+    return [slice(int(start), int(stop)) for start, stop in itertools.pairwise(edges)]
+
+
+def _step_columns(
+    a: Generator, sensitivities: np.ndarray, steps: int, buffers: list[np.ndarray], index: int, group: slice
+) -> None:
+    """``steps`` steps of the columns ``group`` of ``sensitivities`` through ``a``, in place.
+
+    The columns and the arrays of their steps (:meth:`Generator.rk4`) are views of ``buffers[index]``, made
+    once per Hessian: the steps allocate nothing, whatever the number of columns.
+    """
+    rows, width = sensitivities.shape[0], group.stop - group.start
+    columns, *work = (buffer[: rows * width].reshape(rows, width) for buffer in buffers[index])
+    np.copyto(columns, sensitivities[:, group])
+    spare = (work[0], work[1])
+    for _ in range(steps):
+        stepped = a.step(columns, spare)
+        if stepped is spare[1]:  # the step wrote into the spare arrays: the one it read is spare now
+            spare = (spare[0], columns)
+        columns = stepped
+    sensitivities[:, group] = columns
 
 
 def _symmetric(matrix: np.ndarray) -> np.ndarray:

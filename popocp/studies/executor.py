@@ -421,9 +421,15 @@ class TaskQueue:
 
 
 def _guarded(function: Callable[[Any], Any], item: Any) -> Any:
-    """``function(item)``, or a :class:`TaskError` for what it raised (the first line of its message)."""
+    """``function(item)``, or a :class:`TaskError` for what it raised (the first line of its message).
+
+    On one thread: beside the other tasks of a worker, and the other workers, more threads only compete.
+    """
+    from popocp.optimize.reduced import use_threads
+
     try:
-        return function(item)
+        with use_threads(1):
+            return function(item)
     except Exception as error:  # noqa: BLE001 - reported per task, never swallowed: the caller sees it
         lines = str(error).splitlines()
         return TaskError(type(error).__name__, lines[0] if lines else "")
