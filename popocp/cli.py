@@ -236,13 +236,14 @@ def _load(args):
 
 
 def _solve(args) -> int:
-    from popocp.io import read_controls
+    from popocp.io import read_controls, replaceable
     from popocp.optimize.solve import solve
     from popocp.plotting.background import figure_process
     from popocp.plotting.figures import preload as preload_pyplot
 
     problem = _load(args)
     directory = output_directory(args.output, Path("runs") / problem.name)
+    replaceable(directory, "summary.json")  # a directory in the way fails now, not after the solve
     guess = None
     if args.guess is not None:
         guess = read_controls(args.guess, problem)
@@ -446,10 +447,12 @@ def _convergence(args) -> int:
 
 def _closed_loop(args) -> int:
     from popocp.control.receding_horizon import closed_loop
+    from popocp.io import replaceable
 
     _check_parallel(args)
     problem = _load(args)
     directory = output_directory(args.output, Path("runs") / f"{problem.name}-closed-loop")
+    replaceable(directory, "closed_loop.json")
     study = closed_loop(
         problem,
         robots=args.robots,

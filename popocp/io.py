@@ -114,7 +114,7 @@ def write_directory(directory: Path, marker: str, write: Callable[[Path], None])
     SpecError
         If ``directory`` is a file or a directory that is not such a result, or cannot be written.
     """
-    replace = _replaceable(directory, marker)
+    replace = replaceable(directory, marker)
     try:
         directory.parent.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(dir=directory.parent, prefix=f".{directory.name}.", suffix=".tmp"))
@@ -140,8 +140,17 @@ def write_directory(directory: Path, marker: str, write: Callable[[Path], None])
     return directory
 
 
-def _replaceable(directory: Path, marker: str) -> bool:
-    """Whether ``directory`` is an existing result directory (to be replaced); refuse anything else but nothing."""
+def replaceable(directory: Path, marker: str) -> bool:
+    """Whether ``directory`` is an existing result directory (to be replaced); refuse anything else but nothing.
+
+    :func:`write_directory` asks this before it writes; a command asks it before the work that fills the
+    directory too, so that a directory in the way is an error at once, not after a long solve.
+
+    Raises
+    ------
+    SpecError
+        If ``directory`` is a file, or a non-empty directory without the ``marker`` of a popocp result.
+    """
     if not directory.exists() and not directory.is_symlink():
         return False
     if not directory.is_dir():

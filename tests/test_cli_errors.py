@@ -343,3 +343,14 @@ def test_iteration_limits_written_as_floats_are_integers():
     problem = popocp.load(PAPER, ["transcription.presolve_max_iter=5.0", "solver.ncg.max_iter=7.0"])
     assert type(problem.transcription.presolve_max_iter) is int and problem.transcription.presolve_max_iter == 5
     assert type(problem.solver.ncg["max_iter"]) is int and problem.solver.ncg["max_iter"] == 7
+
+
+@pytest.mark.parametrize("command", ["solve", "closed-loop"])
+def test_a_directory_in_the_way_is_refused_before_any_solve(capsys, tmp_path, command):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("precious")
+    code, out, err = run(capsys, [command, PAPER, "-o", mine])
+    assert code == 2 and "start" not in out and "start" not in err  # no solve was announced
+    assert_one_error_line(err, str(mine), "not a popocp result")
+    assert (mine / "notes.txt").read_text() == "precious" and sorted(p.name for p in tmp_path.iterdir()) == ["mine"]
