@@ -91,12 +91,18 @@ def commit() -> str:
 
 def fast_path_cases(repeats: int, baseline: str) -> list[dict]:
     """The paper's one-start direct solve on this checkout and on ``baseline`` (a git revision), alternating in
-    one run: issue #15's rates by position and diffusion must keep the paper's broadcast at today's speed."""
-    job = {"kind": "solve", "spec": SPEC, "settings": SINGLE, "method": "direct"}
+    one run, through the Python API (issue #15: rates by position and diffusion must keep the paper's broadcast
+    at today's speed) and as the ``popocp solve`` command, end to end (issue #13)."""
+    jobs = {
+        "": {"kind": "solve", "spec": SPEC, "settings": SINGLE, "method": "direct"},
+        "popocp solve, ": {"kind": "cli", "spec": SPEC, "settings": SINGLE},
+    }
     label = subprocess.run(
         ["git", "rev-parse", "--short", baseline], cwd=ROOT, capture_output=True, text=True, check=True
     ).stdout.strip()
-    runs: dict[str, list[dict]] = {"this checkout": [], f"baseline {label}": []}
+    runs: dict[str, list[dict]] = {
+        f"{kind}{name}": [] for kind in jobs for name in ("this checkout", f"baseline {label}")
+    }
     with tempfile.TemporaryDirectory() as directory:
         checkout = Path(directory) / "baseline"
         subprocess.run(
@@ -104,38 +110,51 @@ def fast_path_cases(repeats: int, baseline: str) -> list[dict]:
         )
         try:
             for _ in range(repeats):
-                runs["this checkout"].append(run_job(job))
-                runs[f"baseline {label}"].append(run_job(job, package=checkout))
+                for kind, job in jobs.items():
+                    runs[f"{kind}this checkout"].append(run_job(job))
+                    runs[f"{kind}baseline {label}"].append(run_job(job, package=checkout))
         finally:
             subprocess.run(
                 ["git", "worktree", "remove", "--force", str(checkout)], cwd=ROOT, check=False, capture_output=True
             )
     rows = []
     for name, done in runs.items():
-        good = [r for r in done if "solve_s" in r]
+        good = [r for r in done if "J_eps" in r]
         row = {"case": f"fast path, {name}", **(done[-1] if not good else good[-1]), "repeats": len(good)}
         for key in ("wall_s", "solve_s", "build_s"):
-            if good:
+            if good and key in good[0]:
                 row[key] = float(np.median([r[key] for r in good]))
         rows.append(row)
     return rows
 
 
 def fast_path_summary(rows: list[dict]) -> list[str]:
-    """The ratio of this checkout's paper solve to the baseline's (measured in one run)."""
-    mine = next((r for r in rows if r["case"] == "fast path, this checkout" and "solve_s" in r), None)
-    base = next((r for r in rows if r["case"].startswith("fast path, baseline") and "solve_s" in r), None)
+    """The ratios of this checkout's paper solve to the baseline's (measured in one run)."""
+    by_case = {r["case"]: r for r in rows if "J_eps" in r}
+    mine = by_case.get("fast path, this checkout")
+    base = next((r for case, r in by_case.items() if case.startswith("fast path, baseline")), None)
     if not (mine and base):
         return []
-    return [
+    baseline = base["case"].removeprefix("fast path, ")
+    lines = [
         "",
         (
             f"Fast path (the paper's broadcast, one start, direct; medians of {mine['repeats']}, alternating in one "
             f"run): solve {mine['solve_s']:.1f} s on this checkout against {base['solve_s']:.1f} s on "
-            f"{base['case'].removeprefix('fast path, ')}: **{mine['solve_s'] / base['solve_s']:.2f}×**; J^ε "
+            f"{baseline}: **{mine['solve_s'] / base['solve_s']:.2f}×**; J^ε "
             f"{mine['J_eps']:.15g} against {base['J_eps']:.15g}."
         ),
     ]
+    command, command_base = (
+        by_case.get("fast path, popocp solve, this checkout"),
+        by_case.get(f"fast path, popocp solve, {baseline}"),
+    )
+    if command and command_base:
+        lines[-1] += (
+            f" The `popocp solve` command, end to end: {command['wall_s']:.2f} s against {command_base['wall_s']:.2f} s"
+            f" (**{command['wall_s'] / command_base['wall_s']:.2f}×**)."
+        )
+    return lines
 
 
 def repeated(job: dict, repeats: int, threads: int = 1) -> dict:
