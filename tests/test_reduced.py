@@ -127,8 +127,16 @@ def test_the_threads_of_a_hessian(monkeypatch):
     assert reduced_module.hessian_threads() == 3
     with reduced_module.use_threads(0):
         assert reduced_module.hessian_threads() == 1
-    monkeypatch.setenv(reduced_module.THREADS_VARIABLE, "many")  # not a count: the CPUs decide
-    assert 1 <= reduced_module.hessian_threads() <= reduced_module.DEFAULT_THREADS
+    for ignored in ("many", "0", "-2", "²", "3.5", ""):  # not a count of threads: the CPUs decide
+        monkeypatch.setenv(reduced_module.THREADS_VARIABLE, ignored)
+        assert 1 <= reduced_module.hessian_threads() <= reduced_module.DEFAULT_THREADS
+    for huge in ("65", "1000000", "9" * 5000):  # 5000 digits: more than int() reads from a string
+        monkeypatch.setenv(reduced_module.THREADS_VARIABLE, huge)
+        assert reduced_module.hessian_threads() == reduced_module.MAX_THREADS
+    monkeypatch.setenv(reduced_module.THREADS_VARIABLE, " 007 ")
+    assert reduced_module.hessian_threads() == 7
+    with reduced_module.use_threads(10**9):
+        assert reduced_module.hessian_threads() == reduced_module.MAX_THREADS
     assert reduced_module._groups(10, 4) == [slice(0, 10)]  # fewer than THREAD_COLUMNS per group: one
     groups = reduced_module._groups(100, 3)
     assert [g.stop - g.start for g in groups] == [33, 34, 33] and groups[0].start == 0 and groups[-1].stop == 100

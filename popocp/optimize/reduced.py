@@ -281,7 +281,7 @@ class Point:
         states = self.states
         hessian = np.zeros((size, size))
         sensitivities = np.zeros((states.shape[1], size))  # column (k, c): ∂ρ_l/∂u_{k,c}
-        buffers = [np.empty((3, sensitivities.size)) for _ in range(pool.threads)]  # per group: its columns, work
+        work = np.empty((3, sensitivities.size))  # a group's columns and their steps: its columns' part of each row
         rows, cols = np.triu_indices(n_controls)
         objective = problem.objective
         for l, (u, (firsts, q, second)) in enumerate(zip(controls, self._step_derivatives(pool))):  # noqa: E741 (l: S_l)
@@ -301,7 +301,7 @@ class Point:
                 cross = sensitivities[:, :done].T @ q  # (done, C)
                 hessian[:done, block] = cross
                 hessian[block, :done] = cross.T
-                pool.run(_step_columns, a, sensitivities, problem.steps, buffers, _groups(done, pool.threads))
+                pool.run(_step_columns, a, sensitivities, problem.steps, work, _groups(done, pool.threads))
             sensitivities[:, block] = firsts
         curvature = objective.terminal_curvature(states[-1], sensitivities)  # sensitivities: ∂ρ_K/∂u
         if objective.running:
@@ -369,26 +369,33 @@ _THREADS: ContextVar[int | None] = ContextVar("popocp_hessian_threads", default=
 #: The most threads a Hessian takes by default (the GIL keeps more from helping much).
 DEFAULT_THREADS = 8
 
+#: The most threads a Hessian takes: a larger ``POPOCP_NUM_THREADS`` or :func:`use_threads` is taken as this.
+#: (It never starts more threads than it has groups of :data:`THREAD_COLUMNS` columns, and its memory does not
+#: depend on its threads.)
+MAX_THREADS = 64
+
 
 def hessian_threads() -> int:
     """The threads a Hessian uses: :func:`use_threads`'s, else ``POPOCP_NUM_THREADS``, else this process's CPUs (≤ 8).
 
-    A task on a Dask worker runs with one (:mod:`popocp.studies.executor`): the workers are the parallelism.
+    ``POPOCP_NUM_THREADS`` counts if it is a whole number of at least 1 (ASCII digits; at most
+    :data:`MAX_THREADS` are used); anything else is ignored, as OpenMP ignores a bad ``OMP_NUM_THREADS``. A
+    task on a Dask worker runs with one (:mod:`popocp.studies.executor`): the workers are the parallelism.
     """
     chosen = _THREADS.get()
     if chosen is not None:
         return chosen
-    value = os.environ.get(THREADS_VARIABLE, "").strip()
-    if value.isdigit() and int(value) > 0:
-        return int(value)
+    digits = os.environ.get(THREADS_VARIABLE, "").strip().lstrip("0")
+    if digits.isascii() and digits.isdigit():  # "" (unset, or zero) is not
+        return MAX_THREADS if len(digits) > len(str(MAX_THREADS)) else min(int(digits), MAX_THREADS)
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
     return min(cpus, DEFAULT_THREADS)
 
 
 @contextmanager
 def use_threads(threads: int) -> Iterator[None]:
-    """Let the Hessians computed in this context use ``threads`` threads (at least one)."""
-    token = _THREADS.set(max(1, threads))
+    """Let the Hessians computed in this context use ``threads`` threads (at least one, at most :data:`MAX_THREADS`)."""
+    token = _THREADS.set(min(max(1, threads), MAX_THREADS))
     try:
         yield
     finally:
@@ -402,11 +409,11 @@ class ThreadPool:
         self.threads, self._executor = threads, executor
 
     def run(self, function: Callable[..., None], *arguments: Any) -> None:
-        """``function(*arguments[:-1], i, group)`` for every group i of ``arguments[-1]``; returns when all are done."""
+        """``function(*arguments[:-1], group)`` for every group of ``arguments[-1]``; returns when all are done."""
         *fixed, groups = arguments
         executor = self._executor
-        others = [executor.submit(function, *fixed, i, g) for i, g in enumerate(groups) if i] if executor else []
-        function(*fixed, 0, groups[0])
+        others = [executor.submit(function, *fixed, g) for g in groups[1:]] if executor else []
+        function(*fixed, groups[0])
         for other in others:
             other.result()
 
@@ -437,18 +444,19 @@ def _groups(columns: int, threads: int) -> list[slice]:
     return [slice(int(start), int(stop)) for start, stop in itertools.pairwise(edges)]
 
 
-def _step_columns(
-    a: Generator, sensitivities: np.ndarray, steps: int, buffers: list[np.ndarray], index: int, group: slice
-) -> None:
+def _step_columns(a: Generator, sensitivities: np.ndarray, steps: int, work: np.ndarray, group: slice) -> None:
     """``steps`` steps of the columns ``group`` of ``sensitivities`` through ``a``, in place.
 
-    The columns and the arrays of their steps (:meth:`Generator.rk4`) are views of ``buffers[index]``, made
-    once per Hessian: the steps allocate nothing, whatever the number of columns.
+    The columns and the arrays of their steps (:meth:`Generator.rk4`) are views of the part of each row of
+    ``work`` (``(3, sensitivities.size)``, made once per Hessian) that belongs to the columns of ``group``:
+    the steps allocate nothing, and the groups of one interval, which do not overlap, share ``work``
+    whatever their number.
     """
     rows, width = sensitivities.shape[0], group.stop - group.start
-    columns, *work = (buffer[: rows * width].reshape(rows, width) for buffer in buffers[index])
+    part = slice(rows * group.start, rows * group.stop)
+    columns, *spares = (row[part].reshape(rows, width) for row in work)
     np.copyto(columns, sensitivities[:, group])
-    spare = (work[0], work[1])
+    spare = (spares[0], spares[1])
     for _ in range(steps):
         stepped = a.step(columns, spare)
         if stepped is spare[1]:  # the step wrote into the spare arrays: the one it read is spare now
