@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import functools
+from typing import Any
+
 
 class SpecError(ValueError):
     """A problem spec (or a file it names) is invalid.
@@ -16,6 +19,10 @@ class SpecError(ValueError):
         self.reason = message
         where = source if line is None else f"{source}:{line}"
         super().__init__(f"{where}: {path}: {message}" if path else f"{where}: {message}")
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        """Pickled with its source, key path and line (an error raised in a worker process keeps its message)."""
+        return functools.partial(type(self), source=self.source, path=self.path, line=self.line), (self.reason,)
 
 
 QUOTE_LENGTH = 80

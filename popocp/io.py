@@ -39,8 +39,8 @@ def read_bounded(path: str | Path, limit: int, what: str) -> bytes:
         a regular file or is larger than ``limit``.
     """
     source = str(path)
-    try:
-        with open(path, "rb") as handle:
+    try:  # non-blocking: opening a FIFO for reading would wait for a writer
+        with os.fdopen(os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0)), "rb") as handle:
             if not stat.S_ISREG(os.fstat(handle.fileno()).st_mode):
                 raise SpecError(f"cannot read {what}: not a regular file", source=source)
             data = handle.read(limit + 1)
@@ -149,14 +149,25 @@ def replaceable(directory: Path, marker: str) -> bool:
     Raises
     ------
     SpecError
-        If ``directory`` is a file, or a non-empty directory without the ``marker`` of a popocp result.
+        If ``directory`` is a file, a symbolic link, the current directory or one that holds it (it cannot be
+        renamed), cannot be read, or is a non-empty directory without the ``marker`` of a popocp result.
     """
-    if not directory.exists() and not directory.is_symlink():
-        return False
-    if not directory.is_dir():
-        raise SpecError("cannot write: exists and is not a directory", source=str(directory))
-    if not any(directory.iterdir()):
-        return False
+    try:
+        if directory.is_symlink():
+            raise SpecError("cannot write: is a symbolic link; name the directory itself", source=str(directory))
+        if not directory.exists():
+            return False
+        if not directory.is_dir():
+            raise SpecError("cannot write: exists and is not a directory", source=str(directory))
+        if Path.cwd().is_relative_to(directory.resolve()):
+            raise SpecError(
+                "cannot write: is the current directory or holds it, which cannot be replaced; choose another -o",
+                source=str(directory),
+            )
+        if not any(directory.iterdir()):
+            return False
+    except OSError as error:
+        raise write_error(directory, error) from None
     try:
         summary = json.loads(read_bounded(directory / marker, MAX_RESULT_FILE_BYTES, "summary"))
     except (SpecError, ValueError):

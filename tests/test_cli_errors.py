@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import yaml
 
-from popocp import SpecWarning, cli
+from popocp import SpecError, SpecWarning, cli
 from popocp.io import write_controls_csv
 
 from .conftest import start_interruptible
@@ -244,6 +244,71 @@ def test_ctrl_c_during_ipopt_stops_the_run_with_exit_130(tmp_path):
     assert not out.exists() and not list(tmp_path.glob(".r.*"))  # no result, no leftovers
 
 
+def _processes_naming(text: str) -> list[int]:
+    """The processes whose command line holds ``text`` (on Linux, from /proc)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        try:
+            if entry.name.isdigit() and text.encode() in (entry / "cmdline").read_bytes():
+                found.append(int(entry.name))
+        except OSError:  # ended meanwhile
+            continue
+    return found
+
+
+def _wait_for_no_process_naming(text: str, seconds: float = 20.0) -> list[int]:
+    deadline = time.monotonic() + seconds
+    while (left := _processes_naming(text)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return left
+
+
+@pytest.mark.skipif(
+    not sys.platform.startswith("linux") or len(os.sched_getaffinity(0)) < 2,
+    reason="the figure process is forked on Linux with a second CPU",
+)
+def test_ctrl_c_twice_while_the_figure_process_starts_exits_130_at_once(tmp_path):
+    """A second Ctrl-C used to land in the worker pool's shutdown, which then waited for ever."""
+    out = tmp_path / "twice"
+    settings = ["--set", "discretization.cells=200"]
+    proc = start_interruptible(["solve", str(PAPER), "-o", str(out), *settings], cwd=tmp_path)
+    try:
+        for line in proc.stdout:
+            if line.startswith("popocp: start"):  # the figure process was forked just before
+                break
+        proc.send_signal(signal.SIGINT)
+        time.sleep(0.1)
+        proc.send_signal(signal.SIGINT)
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    # 130, or ended by the second SIGINT as Python exits once the first was handled: a shell shows 130 for both
+    assert proc.returncode in (130, -signal.SIGINT), stderr
+    assert stderr.splitlines()[-1] == "popocp: interrupted" and "Traceback" not in stderr
+    assert not out.exists() and not list(tmp_path.glob(".twice.*"))
+    assert _wait_for_no_process_naming(str(out)) == []  # the figure process went too
+
+
+@pytest.mark.skipif(
+    not sys.platform.startswith("linux") or len(os.sched_getaffinity(0)) < 2,
+    reason="the figure process is forked on Linux with a second CPU",
+)
+def test_the_figure_process_ends_when_popocp_is_killed(tmp_path):
+    out = tmp_path / "killed"
+    proc = start_interruptible(["solve", str(PAPER), "-o", str(out), "--set", "discretization.cells=200"], cwd=tmp_path)
+    try:
+        for line in proc.stdout:
+            if line.startswith("popocp: start"):
+                break
+        time.sleep(1.5)  # the worker has pyplot loaded and waits for its task
+        assert len(_processes_naming(str(out))) == 2  # popocp and its figure process
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        proc.kill()
+    assert _wait_for_no_process_naming(str(out)) == []
+
+
 @pytest.mark.parametrize(
     "argv",
     [
@@ -354,3 +419,40 @@ def test_a_directory_in_the_way_is_refused_before_any_solve(capsys, tmp_path, co
     assert code == 2 and "start" not in out and "start" not in err  # no solve was announced
     assert_one_error_line(err, str(mine), "not a popocp result")
     assert (mine / "notes.txt").read_text() == "precious" and sorted(p.name for p in tmp_path.iterdir()) == ["mine"]
+
+
+@pytest.mark.parametrize("command", ["solve", "closed-loop"])
+def test_a_symlink_or_the_current_directory_as_output_is_refused_before_any_solve(
+    capsys, tmp_path, monkeypatch, command
+):
+    """Both used to fail only after the solve, when the result was renamed into place."""
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "link").symlink_to(tmp_path / "empty")
+    code, out, err = run(capsys, [command, PAPER, "-o", tmp_path / "link"])
+    assert code == 2 and "start" not in out and "start" not in err
+    assert_one_error_line(err, str(tmp_path / "link"), "is a symbolic link")
+    monkeypatch.chdir(tmp_path / "empty")
+    code, out, err = run(capsys, [command, PAPER, "-o", "."])
+    assert code == 2 and "start" not in out and "start" not in err
+    assert_one_error_line(err, "is the current directory or holds it")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "link"] and not any((tmp_path / "empty").iterdir())
+
+
+def test_an_output_directory_that_cannot_be_read_is_one_line(tmp_path, monkeypatch):
+    from popocp.io import replaceable
+
+    def refuse(self):
+        raise PermissionError(13, "Permission denied")
+
+    (tmp_path / "locked").mkdir()
+    monkeypatch.setattr(Path, "iterdir", refuse)
+    with pytest.raises(SpecError, match=r"locked: cannot write: Permission denied$"):
+        replaceable(tmp_path / "locked", "summary.json")
+
+
+def test_a_fifo_is_not_read_and_does_not_block(tmp_path):
+    from popocp.io import read_bounded
+
+    os.mkfifo(tmp_path / "summary.json")
+    with pytest.raises(SpecError, match="not a regular file"):
+        read_bounded(tmp_path / "summary.json", 1000, "summary")

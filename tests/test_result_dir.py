@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import io
 import json
+import os
+import signal
+import time
 import warnings
 import zipfile
 
@@ -108,17 +111,42 @@ def test_figures_drawn_by_a_second_process_are_the_same_files(result, tmp_path, 
     assert "controls.png" in json.loads((there / "summary.json").read_text())["files"]
 
 
-def test_an_interrupted_save_waits_for_the_figure_process_and_leaves_nothing(result, tmp_path, monkeypatch, drawer):
-    """The worker draws into the staging directory: it is removed only once the worker is done with it."""
+def test_an_interrupted_save_kills_the_figure_process_and_leaves_nothing(result, tmp_path, monkeypatch):
+    """The worker draws into the staging directory: it is killed before that is removed, so it writes nothing more."""
+    from popocp.plotting.background import FigureProcess, FigureProcessGone
 
     def interrupt(*args, **kwargs):
         raise KeyboardInterrupt
 
     monkeypatch.setattr("popocp.optimize.result.write_npz", interrupt)
-    with pytest.raises(KeyboardInterrupt):
-        result.save(tmp_path / "r", drawer=drawer)
-    drawer.submit(int).result()  # the one worker takes its tasks in order: the figures are done now
+    with FigureProcess() as drawer:
+        with pytest.raises(KeyboardInterrupt):
+            result.save(tmp_path / "r", drawer=drawer)
+        with pytest.raises(FigureProcessGone):
+            drawer.submit(int)
+    time.sleep(1.0)  # time enough for a worker that still ran to write its figures
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_figures_are_drawn_here_if_the_figure_process_was_killed(result, tmp_path):
+    from popocp.plotting.background import FigureProcess
+
+    with FigureProcess() as drawer:
+        assert drawer.submit(int).result() == 0
+        os.kill(drawer.pid, signal.SIGKILL)
+        there = result.save(tmp_path / "there", drawer=drawer)
+    here = result.save(tmp_path / "here")
+    for name in ("controls.png", "density.png", "summary.json"):
+        assert (here / name).read_bytes() == (there / name).read_bytes(), name
+
+
+def test_an_error_in_the_figure_process_reaches_the_caller():
+    from popocp.plotting.background import FigureProcess
+
+    with FigureProcess() as drawer:
+        with pytest.raises(ZeroDivisionError):
+            drawer.submit(divmod, 1, 0).result()
+        assert drawer.submit(divmod, 7, 2).result() == (3, 1)  # the worker goes on
 
 
 def test_a_problem_pickles_as_its_spec(result):
@@ -132,6 +160,33 @@ def test_a_problem_pickles_as_its_spec(result):
     again = pickle.loads(pickle.dumps(result))
     np.testing.assert_array_equal(again.rho, result.rho)
     assert again.summary() == result.summary()
+
+
+def test_a_problem_pickles_with_its_guess_not_its_guess_file(tmp_path):
+    """The figure process unpickles a Result after the solve: the guess file may be gone by then."""
+    import pickle
+
+    from popocp.io import write_controls_csv
+
+    problem = popocp.load(PAPER_SPEC, COARSE)
+    guess = np.linspace(0.1, 1.9, problem.intervals * 3).reshape(problem.intervals, 3)
+    write_controls_csv(tmp_path / "guess.csv", problem.control_names, problem.horizon, guess)
+    data = {**problem.data, "initial_guess": {"controls_csv": "guess.csv"}}
+    guessed = popocp.build_problem(data, str(tmp_path / "spec.yaml"), problem.lines)
+    (tmp_path / "guess.csv").unlink()
+    back = pickle.loads(pickle.dumps(guessed))
+    np.testing.assert_array_equal(back.initial_guess, guessed.initial_guess)
+    assert back.data == guessed.data and back.sha256 == guessed.sha256 and back.source == guessed.source
+
+
+def test_a_spec_error_pickles_with_its_source_path_and_line():
+    """An error raised in a worker process reaches this one with the same message."""
+    import pickle
+
+    error = SpecError("must be positive", source="spec.yaml", path="discretization.cells", line=39)
+    back = pickle.loads(pickle.dumps(error))
+    assert str(back) == str(error) == "spec.yaml:39: discretization.cells: must be positive"
+    assert (back.source, back.path, back.line, back.reason) == ("spec.yaml", "discretization.cells", 39, error.reason)
 
 
 @pytest.mark.parametrize("name", ["controls.csv", "density.npz", "spec.yaml"])

@@ -245,20 +245,26 @@ class Result:
     def _write_files(self, directory: Path, figures: bool, drawer: FigureProcess | None = None) -> None:
         """Every file of the result directory but ``summary.json``; the figures by ``drawer`` if given."""
         from popocp.plotting import figures as plots
+        from popocp.plotting.background import FigureProcessGone
 
         if not figures or drawer is None:
             self._write_data(directory)
             if figures:
                 plots.save_figures(self, directory)
             return
-        import concurrent.futures
-
-        drawn = drawer.submit(plots.save_figures, self, directory)
+        try:
+            drawn = drawer.submit(plots.save_figures, self, directory)
+        except FigureProcessGone:  # killed since it started (out of memory, say): draw here
+            self._write_files(directory, figures)
+            return
         try:
             self._write_data(directory)
             drawn.result()  # the worker's error, if any, is raised here
-        finally:  # on an error or Ctrl-C the caller removes `directory`: not before the worker is done with it
-            concurrent.futures.wait([drawn])
+        except FigureProcessGone:
+            plots.save_figures(self, directory)
+        finally:  # on an error or Ctrl-C the caller removes `directory`: not while the worker may write into it
+            if not drawn.done():
+                drawer.kill()
 
     def _write_data(self, directory: Path) -> None:
         """The files of the result directory but ``summary.json`` and the figures."""

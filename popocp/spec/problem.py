@@ -34,7 +34,7 @@ import os
 import re
 import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar, cast
@@ -448,13 +448,23 @@ class Problem:
     def __reduce__(self) -> tuple[Any, ...]:
         """Pickled as its spec: unpickling validates ``data`` again (:func:`build_problem`), in a few milliseconds.
 
-        The expressions of a problem are compiled into functions, which do not pickle; its spec does.
+        The expressions of a problem are compiled into functions, which do not pickle; its spec does. The
+        initial guess goes as the array read, not as its ``controls_csv`` file, which unpickling does not read
+        again (it may have changed or gone since).
         """
-        return build_problem, (dict(self.data), self.source, dict(self.lines))
+        return _unpickle_problem, (dict(self.data), self.source, dict(self.lines), self.initial_guess)
 
     def error(self, path: Iterable[str | int], message: str) -> SpecError:
         """A :class:`SpecError` about the spec key ``path``, at its line in the spec file (if known)."""
         return failure(self.source, self.lines)(path, message)
+
+
+def _unpickle_problem(
+    data: Mapping[str, Any], source: str, lines: Mapping[Path_, int], initial_guess: np.ndarray | None
+) -> Problem:
+    """:meth:`Problem.__reduce__`'s inverse: the problem of ``data`` without reading its ``controls_csv``."""
+    unread = {key: value for key, value in data.items() if key != "initial_guess"}
+    return replace(build_problem(unread, source, lines), data=data, initial_guess=initial_guess)
 
 
 def _check_magnitude(values: np.ndarray, error: Callable[[str], SpecError]) -> None:
