@@ -150,7 +150,8 @@ def replaceable(directory: Path, marker: str) -> bool:
     ------
     SpecError
         If ``directory`` is a file, a symbolic link, the current directory or one that holds it (it cannot be
-        renamed), cannot be read, or is a non-empty directory without the ``marker`` of a popocp result.
+        renamed), cannot be read, is a non-empty directory without the ``marker`` of a popocp result, or is
+        a result that this process may not write (it would be replaced, but could not be removed).
     """
     try:
         if directory.is_symlink():
@@ -176,6 +177,12 @@ def replaceable(directory: Path, marker: str) -> bool:
         raise SpecError(
             f"cannot write: a directory that is not a popocp result (no {marker} of one) is in the "
             "way; choose another -o or remove it",
+            source=str(directory),
+        )
+    if not os.access(directory, os.W_OK | os.X_OK):  # its files could not be removed once the new one is in place
+        raise SpecError(
+            "cannot write: the result in the way is read-only (no write permission); choose another -o or make "
+            "it writable",
             source=str(directory),
         )
     return True

@@ -456,3 +456,17 @@ def test_a_fifo_is_not_read_and_does_not_block(tmp_path):
     os.mkfifo(tmp_path / "summary.json")
     with pytest.raises(SpecError, match="not a regular file"):
         read_bounded(tmp_path / "summary.json", 1000, "summary")
+
+
+def test_a_read_only_result_in_the_way_is_refused_before_any_solve(capsys, tmp_path, monkeypatch):
+    """It was replaced, but the old one could not be removed: exit 2 with the new result in place, and a .old left."""
+    out = tmp_path / "kept"
+    code, _, _ = run(capsys, ["solve", PAPER, "-o", out, "--no-figures", *COARSE])
+    assert code == 0
+    before = (out / "summary.json").read_bytes()
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda path, mode: False if Path(path) == out else real_access(path, mode))
+    code, stdout, err = run(capsys, ["solve", PAPER, "-o", out, "--no-figures", *COARSE])
+    assert code == 2 and "start" not in stdout and "start" not in err
+    assert_one_error_line(err, str(out), "the result in the way is read-only")
+    assert (out / "summary.json").read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["kept"]
