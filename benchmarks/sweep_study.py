@@ -14,10 +14,6 @@ benchmarks/sweep_study.py [--repeats R] [--quick]``. Writes ``benchmarks/SWEEP.m
    workers (against half the sum). A 1-case sweep of the same
    spec, run beside each, splits the overhead into what a sweep pays once (start-up, imports, the cluster,
    sweep.png) and what it pays per case (validation, writing, scheduling).
-
-In this process (``--workers 1``) a case's Hessian runs on a thread per CPU unless ``POPOCP_NUM_THREADS`` says
-otherwise, while a Dask worker's runs on one: run with ``POPOCP_NUM_THREADS=1`` to compare the engines alone, and
-without it to compare what a user gets. SWEEP.md says which.
 """
 
 from __future__ import annotations
@@ -146,9 +142,7 @@ def main() -> None:
         (
             f"Made by `benchmarks/sweep_study.py` at commit {out['commit']} on {out['machine']['cpu']} "
             f"({out['machine']['cores']} cores), Python {out['machine']['python']}, casadi {out['machine']['casadi']}, "
-            f"`OMP_NUM_THREADS=1`, `POPOCP_NUM_THREADS={os.environ.get('POPOCP_NUM_THREADS', '')}` (empty: the "
-            f"Hessian of a case solved in this process uses a thread per CPU; a Dask worker's uses one), "
-            f"{out['machine']['date']}; {how}. Wall times are "
+            f"`OMP_NUM_THREADS=1`, {out['machine']['date']}; {how}. Wall times are "
             "whole `popocp sweep` processes (start-up, validation of every case, the cluster's start and stop, every "
             "file)."
         ),
