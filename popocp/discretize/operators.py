@@ -134,8 +134,13 @@ class Generator:
             mixed = np.matmul(self.directions[:, None], weighted[None]).sum(axis=2)
         return mixed.reshape(n_controls, *x.shape)
 
-    def _stage(self, j: int, y: np.ndarray, x: np.ndarray) -> np.ndarray:
-        out = self.mix((self.h / HORNER[j]) * self.switching, y)
+    def _stage(self, j: int, y: np.ndarray, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """``x + (h / HORNER[j]) A y``, into ``out`` if given (one generator of a uniform model: :meth:`rk4`)."""
+        matrix = (self.h / HORNER[j]) * self.switching
+        if out is None:
+            out = self.mix(matrix, y)
+        else:
+            np.dot(matrix[0], y.reshape(self.n_states, -1), out=out.reshape(self.n_states, -1))
         out += x
         self.scaled_transport[j].multiply_add(self._rows(y), self._rows(out))
         return out
@@ -149,18 +154,7 @@ class Generator:
         """
         if work is None or self.batch is not None or self.profiles is not None:
             return rk4_horner(x, self._stage)
-
-        def stage(j: int, y: np.ndarray, start: np.ndarray) -> np.ndarray:
-            out = work[j % 2]
-            np.dot(
-                (self.h / HORNER[j]) * self.switching[0],
-                y.reshape(self.n_states, -1),
-                out=out.reshape(self.n_states, -1),
-            )
-            out += start
-            return self.scaled_transport[j].multiply_add(y, out)
-
-        return rk4_horner(x, stage)
+        return rk4_horner(x, lambda j, y, start: self._stage(j, y, start, work[j % 2]))
 
     def diffuse_before(self, x: np.ndarray) -> np.ndarray:
         """``E_before x``: the half-step diffusion that opens a step (``x`` itself without noise)."""
