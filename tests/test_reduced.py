@@ -137,6 +137,10 @@ def test_the_threads_of_a_hessian(monkeypatch):
     assert reduced_module.hessian_threads() == 7
     with reduced_module.use_threads(10**9):
         assert reduced_module.hessian_threads() == reduced_module.MAX_THREADS
+    seen: list = []
+    reduced_module.ThreadPool(1, None).run(lambda tag, group: seen.append((tag, group)), "x", [1, 2, 3])
+    assert seen == [("x", 1), ("x", 2), ("x", 3)]  # one thread runs every group
+    assert list(reduced_module.ThreadPool(1, None).map(str, [1, 2])) == ["1", "2"]
     assert reduced_module._groups(10, 4) == [slice(0, 10)]  # fewer than THREAD_COLUMNS per group: one
     groups = reduced_module._groups(100, 3)
     assert [g.stop - g.start for g in groups] == [33, 34, 33] and groups[0].start == 0 and groups[-1].stop == 100

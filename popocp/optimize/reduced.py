@@ -322,9 +322,7 @@ class Point:
         """
         problem = self.problem
         numbers = _batch_numbers(self.states.shape[1], problem.steps, problem.operators.n_controls)[1]
-        batches = list(_batches(problem.intervals, numbers))
-        done = pool.map(self._batch_derivatives, batches) if pool.threads > 1 else map(self._batch_derivatives, batches)
-        for batch in done:
+        for batch in pool.map(self._batch_derivatives, list(_batches(problem.intervals, numbers))):
             yield from batch
 
     def _batch_derivatives(self, batch: slice) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -380,7 +378,8 @@ def hessian_threads() -> int:
 
     ``POPOCP_NUM_THREADS`` counts if it is a whole number of at least 1 (ASCII digits; at most
     :data:`MAX_THREADS` are used); anything else is ignored, as OpenMP ignores a bad ``OMP_NUM_THREADS``. A
-    task on a Dask worker runs with one (:mod:`popocp.studies.executor`): the workers are the parallelism.
+    task of an :class:`~popocp.studies.executor.Executor` (a sweep's case, a closed loop's replica) runs with
+    one, on a Dask worker or in this process: the workers are the parallelism.
     """
     chosen = _THREADS.get()
     if chosen is not None:
@@ -413,17 +412,20 @@ class ThreadPool:
         *fixed, groups = arguments
         executor = self._executor
         others = [executor.submit(function, *fixed, g) for g in groups[1:]] if executor else []
-        function(*fixed, groups[0])
+        for group in groups[:1] if executor else groups:
+            function(*fixed, group)
         for other in others:
             other.result()
 
-    def map(self, function: Callable[[Any], Any], items: list[Any]) -> list[Any]:
-        """``[function(item) for item in items]``, every other item on the other threads, all done on return."""
+    def map(self, function: Callable[[Any], Any], items: list[Any]) -> Iterator[Any]:
+        """``function(item)`` for every item, in order: one at a time as they are taken on one thread; else every
+        other item on the other threads, all done before the first is returned."""
         if self._executor is None:
-            return [function(item) for item in items]
+            yield from map(function, items)
+            return
         others = {i: self._executor.submit(function, item) for i, item in enumerate(items) if i % self.threads}
         here = {i: function(item) for i, item in enumerate(items) if not i % self.threads}
-        return [here[i] if i in here else others[i].result() for i in range(len(items))]
+        yield from (here[i] if i in here else others[i].result() for i in range(len(items)))
 
 
 @contextmanager
