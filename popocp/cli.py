@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import itertools
 import os
 import sys
@@ -66,6 +67,9 @@ def _parser() -> argparse.ArgumentParser:
     ) -> None:
         sub.add_argument("--workers", type=int, metavar="N", help=workers)
         sub.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://head:8786")
+        sub.add_argument(
+            "--dashboard", action="store_true", help="serve a local cluster's Dask dashboard (on 127.0.0.1 only)"
+        )
 
     def controlled(sub: argparse.ArgumentParser) -> None:
         sub.add_argument("source", type=Path, help="a result directory (from popocp solve) or a spec (with --controls)")
@@ -195,6 +199,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("popocp: interrupted", file=sys.stderr)
         return 130
+
+
+def console() -> int:
+    """The ``popocp`` console script: :func:`main`, then an exit that skips the last garbage collections.
+
+    When the command has returned, every object still alive moves to the collector's permanent generation
+    (:func:`gc.freeze`), so the collections of the interpreter's shutdown do not walk the objects of every
+    library loaded (126 000 after a solve with Dask imported). That saved 0.1 s at the end of a solve and 0.3 s
+    after a sweep on Dask on the development machine. Nothing that popocp writes waits for a collection: its
+    files are closed and in place before the command returns. :func:`main`, called from Python, leaves the
+    collector as it is.
+    """
+    code = main()
+    gc.freeze()
+    return code
 
 
 def output_directory(given: str | None, default: Path) -> Path:
@@ -409,6 +428,7 @@ def _simulate(args) -> int:
         dt=args.dt,
         workers=args.workers,
         scheduler=args.scheduler,
+        dashboard=args.dashboard,
         announce=_announce,
     )
     write_json(directory / "simulate.json", run.summary())
@@ -466,6 +486,7 @@ def _closed_loop(args) -> int:
         dt=args.dt,
         workers=args.workers,
         scheduler=args.scheduler,
+        dashboard=args.dashboard,
         announce=_announce,
     )
     study.save(directory, figures=not args.no_figures)
@@ -479,6 +500,8 @@ def _sweep(args) -> int:
     from popocp.studies.sweep import prepare, run
 
     workers = check_workers(args.workers, args.scheduler)
+    executor = Executor(workers, args.scheduler, announce=_announce, dashboard=args.dashboard)
+    executor.start_early()  # its imports run beside the validation of the cases
     problem = _load(args)
     directory = output_directory(args.output, Path("runs") / f"{problem.name}-sweep")
     sweep = prepare(
@@ -491,7 +514,7 @@ def _sweep(args) -> int:
         figures=not args.no_figures,
     )
     _announce(f"{len(sweep.cases)} cases, all valid; running them")
-    run(sweep, directory, Executor(workers, args.scheduler, announce=_announce), resume=args.resume, announce=_announce)
+    run(sweep, directory, executor, resume=args.resume, announce=_announce)
     print(sweep.table())
     failed = sweep.failed
     if failed:
@@ -501,4 +524,4 @@ def _sweep(args) -> int:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    sys.exit(console())

@@ -177,6 +177,22 @@ def test_subprocess_exit_code_and_single_stderr_line(tmp_path):
     assert_one_error_line(proc.stderr, f"{bad}:", "invalid YAML")
 
 
+def test_console_script_returns_the_exit_code_and_freezes_the_collector(monkeypatch, tmp_path, capsys):
+    """``popocp`` (cli.console) is main() and then gc.freeze(); main() alone leaves the collector as it is."""
+    import gc
+
+    monkeypatch.setattr(sys, "argv", ["popocp", "solve", str(tmp_path / "missing.yaml")])
+    assert gc.get_freeze_count() == 0
+    assert cli.main() == 2 and gc.get_freeze_count() == 0
+    assert_one_error_line(capsys.readouterr().err, str(tmp_path / "missing.yaml"), "cannot read")
+    try:
+        assert cli.console() == 2
+        assert gc.get_freeze_count() > 0
+    finally:
+        gc.unfreeze()
+    assert_one_error_line(capsys.readouterr().err, str(tmp_path / "missing.yaml"), "cannot read")
+
+
 COARSE = ["--set", "discretization.cells=20", "--set", "multistart.shifts=[]"]
 
 

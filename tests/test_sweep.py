@@ -417,6 +417,47 @@ def test_a_local_cluster_runs_its_workers_without_dask_malloc_trimming_and_profi
     assert len(loaded) == 5 and loaded == [fork_server] * 5
 
 
+def test_a_local_cluster_serves_a_dashboard_only_when_asked_and_then_on_127_0_0_1_only():
+    """Dask's default dashboard listens on every interface; a local cluster's is off, or bound to 127.0.0.1.
+
+    The sockets are read from /proc/net/tcp (Linux), since Dask's link names 127.0.0.1 however it is bound.
+    The executor is started early (:meth:`Executor.start_early`), as ``popocp sweep`` does, and its workers
+    still run tasks.
+    """
+    if not Path("/proc/net/tcp").exists():
+        pytest.skip("reads the listening sockets from /proc/net/tcp (Linux)")
+    script = (
+        "import json\n"
+        "from popocp.studies.executor import Executor\n"
+        "found = []\n"
+        "for dashboard in (False, True):\n"
+        "    lines = []\n"
+        "    executor = Executor(workers=2, dashboard=dashboard, announce=lines.append)\n"
+        "    executor.start_early()\n"
+        "    with executor:\n"
+        "        link = executor.dashboard_link\n"
+        "        port = int(link.rsplit(':', 1)[1].split('/')[0]) if link else None\n"
+        "        table = open('/proc/net/tcp').read().splitlines()[1:]\n"
+        "        listening = [row.split()[1] for row in table if row.split()[3] == '0A']\n"
+        "        values = sorted(v for _, v in executor.map(abs, [-1, -2]))\n"
+        "    found.append([link, port, listening, lines, values])\n"
+        "print(json.dumps(found))\n"
+    )
+    environment = {k: v for k, v in os.environ.items() if k != "MALLOC_TRIM_THRESHOLD_"}  # see the test above
+    proc = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=False, env=environment
+    )
+    assert proc.returncode == 0, proc.stderr
+    (off_link, _, _, off_lines, off_values), (link, port, listening, lines, values) = json.loads(
+        proc.stdout.splitlines()[-1]
+    )
+    assert off_link is None and off_values == values == [1, 2]
+    assert off_lines == ["running on 2 local worker processes"]
+    assert link.startswith("http://127.0.0.1:") and lines == [f"running on 2 local worker processes; dashboard {link}"]
+    bound = [address for address in listening if int(address.split(":")[1], 16) == port]
+    assert bound == [f"0100007F:{port:04X}"]  # 127.0.0.1 only (little-endian hex), not 00000000: every interface
+
+
 @pytest.mark.parametrize("starts", [(), SEVERAL_STARTS], ids=["one start", "several starts"])
 def test_killing_a_worker_mid_sweep_loses_no_finished_case(tmp_path, cluster, starts):
     problem = popocp.load(PAPER_SPEC, [*SMALL[1::2], *starts[1::2]])

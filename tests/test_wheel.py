@@ -144,7 +144,7 @@ def _check_contents(wheel: Path, pyproject: dict, version: str) -> None:
         assert "MIT" in (meta.get("License-Expression") or meta.get("License") or ""), meta.items()
         assert "LICENSE" in meta.get_all("License-File", []), meta.items()
         entry_points = archive.read(f"{dist_info}/entry_points.txt").decode()
-        assert "popocp = popocp.cli:main" in entry_points
+        assert "popocp = popocp.cli:console" in entry_points
 
 
 def _dependency_paths(fresh_path: list[str]) -> list[str]:

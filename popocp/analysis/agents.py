@@ -123,7 +123,7 @@ if TYPE_CHECKING:
 
     from popocp.optimize.reduced import ReducedProblem
     from popocp.spec.expressions import Expression
-    from popocp.studies.executor import TaskError
+    from popocp.studies.executor import Executor, TaskError
 
 #: Velocity field of one state: ``(m, D)`` positions → ``(m, D)`` velocities.
 _Field = Callable[[np.ndarray], np.ndarray]
@@ -325,6 +325,7 @@ def simulate(
     *,
     workers: int | None = None,
     scheduler: str | None = None,
+    dashboard: bool = False,
     chunk: int | None = None,
     announce: Callable[[str], None] | None = None,
 ) -> AgentSimulation:
@@ -359,6 +360,8 @@ def simulate(
         Where the chunks run: ``workers`` local Dask worker processes, or the Dask scheduler at the address
         ``scheduler``. Default: one after the other in this process. A run of one chunk always runs here
         (``announce`` says so when workers or a scheduler were asked for).
+    dashboard
+        Whether a local cluster serves Dask's dashboard (on 127.0.0.1 only).
     chunk
         Most robots of one chunk, from 1 to :data:`~popocp.spec.limits.MAX_ROBOTS` (default
         :data:`CHUNK_ROBOTS`).
@@ -389,9 +392,9 @@ def simulate(
     check_arguments(problem, robots, seed, dt, chunk)
     sizes = chunk_sizes(robots, chunk)
     if len(sizes) > 1:
-        from popocp.studies.executor import check_workers
+        from popocp.studies.executor import Executor, check_workers
 
-        check_workers(1 if workers is None and scheduler is None else workers, scheduler, source="simulate")
+        workers = check_workers(1 if workers is None and scheduler is None else workers, scheduler, source="simulate")
     motion = robot_motion(problem, dt, robots)
     edges = _bin_edges(problem, bins)
     if len(sizes) == 1:
@@ -400,7 +403,13 @@ def simulate(
         total = _run_chunk(problem, controls, robots, seed, motion, edges, keep=True)
     else:
         total = _run_chunks(
-            problem, controls, sizes, chunk_seeds(seed, len(sizes)), motion, edges, workers, scheduler, announce
+            problem,
+            controls,
+            sizes,
+            chunk_seeds(seed, len(sizes)),
+            motion,
+            edges,
+            Executor(workers, scheduler, announce, dashboard=dashboard),
         )
     fine = reduced_problem(problem, cells=problem.discretization.fine_shape)
     fine_states = fine.forward(controls)
@@ -610,16 +619,14 @@ def _run_chunks(
     seeds: Sequence[np.random.SeedSequence],
     motion: Motion,
     edges: tuple[np.ndarray, ...],
-    workers: int | None,
-    scheduler: str | None,
-    announce: Callable[[str], None] | None = None,
+    executor: Executor,
 ) -> _ChunkStatistics:
     """Run the chunks on an :class:`~popocp.studies.executor.Executor` and add them up in chunk order.
 
     The chunks are added in their order whatever order they finish in, so that the floating-point sums do
     not depend on the workers; a finished chunk waits only for the ones before it.
     """
-    from popocp.studies.executor import Executor, TaskError
+    from popocp.studies.executor import TaskError
 
     tasks = [
         {
@@ -633,11 +640,9 @@ def _run_chunks(
         }
         for size, s in zip(sizes, seeds)
     ]
-    if workers is None and scheduler is None:
-        workers = 1
     pending: dict[int, _ChunkStatistics] = {}
     total, added = None, 0
-    with Executor(workers, scheduler, announce=announce) as executor:
+    with executor:
         function = _chunk_task if executor.parallel else functools.partial(_chunk_task, problem=problem, motion=motion)
         for index, value in executor.map(function, tasks, progress="robot chunks"):
             if isinstance(value, TaskError):

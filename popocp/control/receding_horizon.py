@@ -297,6 +297,7 @@ def closed_loop(
     announce: Callable[[str], None] | None = None,
     workers: int | None = None,
     scheduler: str | None = None,
+    dashboard: bool = False,
 ) -> ClosedLoopStudy:
     """Run open and closed loop on the same robots (see the module docstring).
 
@@ -336,6 +337,8 @@ def closed_loop(
         first plan's controls, the disturbances, the replica's :class:`numpy.random.SeedSequence`) and rebuilds
         the problem and the robots' motion itself; the results are put back in replica order, so every number
         is the same whatever the workers.
+    dashboard
+        Whether a local cluster serves Dask's dashboard (on 127.0.0.1 only).
 
     Returns
     -------
@@ -372,6 +375,8 @@ def closed_loop(
         disturbances = parse_disturbances(problem, pairs)
     check_settings(problem, robots, replicas, replan_every, seed, observe, estimate)
     workers = check_workers(1 if workers is None and scheduler is None else workers, scheduler, source="closed loop")
+    executor = Executor(workers, scheduler, announce=announce, dashboard=dashboard)
+    executor.start_early()  # its imports run beside the first plan's solve
     moving = robots * replicas * (3 if estimate else 2)  # every policy's robots, for the limits
     try:
         motion = robot_motion(problem, dt, moving)
@@ -420,7 +425,7 @@ def closed_loop(
             }
             for stream in streams
         ]
-        found = _on_executor(Executor(workers, scheduler, announce=announce), tasks, announce)
+        found = _on_executor(executor, tasks, announce)
     outcomes = {p: [replica[p] for replica in found] for p in policies}
     runs = {
         p: PolicyRun(

@@ -9,6 +9,11 @@ lists of independent tasks, and an :class:`Executor` runs them:
 - ``scheduler="tcp://host:8786"``: on an existing Dask cluster (started by ``dask scheduler`` /
   ``dask worker``, or by ``dask-jobqueue`` on Slurm or PBS), whose dashboard link is announced.
 
+A local cluster serves Dask's dashboard only when asked (``dashboard=True``, ``--dashboard``), and then on this
+machine alone (``127.0.0.1``, a free port). Dask's own default listens on every network interface, and starting
+it (bokeh) made a local cluster take 1.8 s to start instead of 0.9 s on the development machine; the progress
+bar shows a sweep's progress without it.
+
 Some of Dask's defaults slow popocp's solves, and a local cluster runs without them
 (:data:`LOCAL_WORKER_CONFIG`):
 
@@ -70,6 +75,10 @@ LOCAL_WORKER_CONFIG: dict[str, Any] = {
     "distributed.admin.system-monitor.interval": "1s",
     "distributed.worker.memory.monitor-interval": "1s",
 }
+
+#: Where a local cluster's scheduler serves HTTP (its health and metrics, and the dashboard when asked): this
+#: machine only, on a free port. Dask's default is port 8787 (on every interface for ``":8787"``).
+LOCAL_DASHBOARD = "127.0.0.1:0"
 
 #: What a local cluster's fork server imports before it forks the first worker (module docstring): Dask and the
 #: solve stack with CasADi (imported lazily elsewhere); pyplot, for the figures a case draws, is added by
@@ -177,7 +186,10 @@ class Executor:
     scheduler
         Address of an existing Dask scheduler instead (``tcp://host:port``).
     announce
-        Called with one line: the dashboard's link when a cluster is used.
+        Called with one line: where the tasks run, and the dashboard's link when there is one.
+    dashboard
+        Serve Dask's dashboard for a local cluster, on ``127.0.0.1`` only (module docstring); its link is
+        announced. An existing cluster's (``scheduler``) is announced whatever this says.
 
     Examples
     --------
@@ -187,14 +199,21 @@ class Executor:
     """
 
     def __init__(
-        self, workers: int | None = None, scheduler: str | None = None, announce: Callable[[str], None] | None = None
+        self,
+        workers: int | None = None,
+        scheduler: str | None = None,
+        announce: Callable[[str], None] | None = None,
+        *,
+        dashboard: bool = False,
     ):
         self.workers = check_workers(workers, scheduler, source="Executor")
         self.scheduler = scheduler
         self.announce = announce
+        self.dashboard = dashboard
         self._client: Any = None
         self._cluster: Any = None
         self._config: Any = None
+        self._forked: bool | None = None  # a local cluster's workers are forked from the fork server (start_early)
 
     @property
     def parallel(self) -> bool:
@@ -203,16 +222,32 @@ class Executor:
 
     @property
     def dashboard_link(self) -> str | None:
-        """The Dask dashboard's address, while a cluster is in use (None in-process or without bokeh)."""
-        return None if self._client is None else self._client.dashboard_link
+        """The Dask dashboard's address while a cluster is in use; None in this process or when a local cluster
+        serves none."""
+        if self._client is None or (self._cluster is not None and not self.dashboard):
+            return None
+        link: str | None = self._client.dashboard_link
+        return link
+
+    def start_early(self) -> None:
+        """Start what a local cluster forks its workers from (the fork server and its imports) now.
+
+        Call it before the work that comes ahead of the ``with`` block (a sweep validates its cases): the fork
+        server's imports then run beside that work, on another core, and the cluster starts sooner (by 0.3 to
+        0.5 s of 1.9 s on the development machine). Entering does it anyway; it does nothing in this process,
+        with a scheduler, or where the workers are spawned.
+        """
+        if self._forked is None and self.parallel and self.scheduler is None:
+            os.environ.setdefault("OMP_NUM_THREADS", "1")  # the local workers inherit it: one thread per solve
+            os.environ.setdefault("MPLBACKEND", "Agg")
+            self._forked = start_fork_server()
 
     def __enter__(self) -> Self:
         if not self.parallel:
             return self
-        os.environ.setdefault("OMP_NUM_THREADS", "1")  # the local workers inherit it: one thread per solve
-        os.environ.setdefault("MPLBACKEND", "Agg")
         config = dict(LOCAL_WORKER_CONFIG)
-        if self.scheduler is None and start_fork_server():  # first: it imports while Dask is imported here
+        self.start_early()  # first: the fork server imports while Dask is imported here
+        if self._forked:
             config["distributed.worker.multiprocessing-method"] = "forkserver"
         import dask
         from distributed import Client, LocalCluster
@@ -228,7 +263,8 @@ class Executor:
                     n_workers=self.workers,
                     threads_per_worker=1,
                     processes=True,
-                    dashboard_address=":0",
+                    dashboard_address=LOCAL_DASHBOARD,  # the scheduler's HTTP server (health, metrics) in any case
+                    scheduler_kwargs={"dashboard": self.dashboard},
                     silence_logs=logging.ERROR,
                 )
                 self._client = Client(self._cluster)

@@ -202,6 +202,7 @@ def sweep(
     figures: bool = True,
     workers: int | None = None,
     scheduler: str | None = None,
+    dashboard: bool = False,
     resume: bool = False,
     announce: Callable[[str], None] | None = None,
 ) -> Sweep:
@@ -217,9 +218,10 @@ def sweep(
         The output directory.
     zipped, method, robots, seed, figures
         As :func:`prepare`.
-    workers, scheduler
+    workers, scheduler, dashboard
         Where the cases run (:class:`~popocp.studies.executor.Executor`): N local worker processes (default:
-        the cores; 1: this process) or an existing Dask scheduler's address.
+        the cores; 1: this process) or an existing Dask scheduler's address; whether a local cluster serves
+        Dask's dashboard (on 127.0.0.1).
     resume
         Keep the finished cases of an earlier sweep in ``directory``.
     announce
@@ -235,7 +237,8 @@ def sweep(
     >>> study = popocp.sweep(problem, ["epsilon=1e-4:1e-1:4:log"], "runs/eps", workers=2)  # doctest: +SKIP
     >>> [row["J_fine"] for row in study.rows.values()]                                      # doctest: +SKIP
     """
-    executor = Executor(workers, scheduler, announce=announce)
+    executor = Executor(workers, scheduler, announce=announce, dashboard=dashboard)
+    executor.start_early()  # its imports run beside the validation of the cases
     prepared = prepare(problem, vary, zipped=zipped, method=method, robots=robots, seed=seed, figures=figures)
     return run(prepared, directory, executor, resume=resume, announce=announce)
 
