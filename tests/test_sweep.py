@@ -18,6 +18,7 @@ import popocp
 from popocp.cli import main
 from popocp.errors import SpecError
 from popocp.studies.cases import combine, parse_variation
+from popocp.studies.sweep import prepare
 
 from .conftest import PAPER_SPEC, start_interruptible
 
@@ -523,3 +524,37 @@ def test_ctrl_c_stops_the_sweep_with_exit_130_and_says_interrupted(tmp_path):
     assert 1 <= len(done) < 40 and all((out / r["directory"] / "summary.json").exists() for r in done)
     on_disk = {path.name for path in (out / "cases").iterdir() if (path / "summary.json").exists()}
     assert {r["id"] for r in done} <= on_disk and len(on_disk) - len(done) <= 1  # at most the case in flight
+
+
+def test_the_sweep_figure_shows_each_rows_values_and_switching_times_on_zero_to_t():
+    """One key: J, J^ε, J_fine against it, then one panel per control with its switching times on [0, T]."""
+    import matplotlib.pyplot as plt
+
+    sweep = prepare(popocp.load(PAPER_SPEC, SMALL[1::2]), ["epsilon=1e-4,1e-2,1e-1"])
+    values = [(1.2, 1.1, 1.3, [1.5, 2.0]), (1.0, 0.9, 1.05, [0.5]), (None, None, None, None)]
+    for case, (J, J_eps, J_fine, u1) in zip(sweep.cases, values):
+        done = J is not None
+        sweep.rows[case.index] = {
+            **sweep.pending_row(case),
+            "status": "Solve_Succeeded" if done else "error",
+            "success": done,
+            "J": J,
+            "J_eps": J_eps,
+            "J_fine": J_fine,
+            **({"switches.u1": u1, "switches.u2": [], "switches.u3": []} if done else {}),
+        }
+    figure = sweep.plot()
+    top, *panels = figure.axes
+    assert [ax.get_ylabel() for ax in panels] == [f"{name}\nswitches [h]" for name in ("u1", "u2", "u3")]
+    lines = {line.get_label(): line for line in top.get_lines()}
+    assert np.array_equal(lines["J"].get_xdata(), [1e-4, 1e-2, 1e-1])
+    np.testing.assert_array_equal(lines["J"].get_ydata(), [1.2, 1.0, np.nan])  # the failed case is left out
+    np.testing.assert_array_equal(lines["J^ε"].get_ydata(), [1.1, 0.9, np.nan])
+    np.testing.assert_array_equal(lines["J_fine"].get_ydata(), [1.3, 1.05, np.nan])
+    assert "1 of 3 cases failed" in top.get_title()
+    (switches,) = panels[0].get_lines()
+    assert list(zip(switches.get_xdata(), switches.get_ydata())) == [(1e-4, 1.5), (1e-4, 2.0), (1e-2, 0.5)]
+    assert all(ax.get_ylim() == (0.0, 3.0) for ax in panels)  # the horizon T = 3 h
+    assert [t.get_text() for t in panels[1].texts] == ["no switch"] and not panels[0].texts
+    assert panels[-1].get_xscale() == "log"
+    plt.close(figure)

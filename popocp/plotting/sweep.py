@@ -3,9 +3,11 @@ map of J over two keys."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
+
+from popocp.plotting.figures import stacked_axes
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -34,8 +36,6 @@ def plot_sweep(sweep: Sweep) -> Figure:
     matplotlib.figure.Figure
         A new figure.
     """
-    import matplotlib.pyplot as plt
-
     rows = [sweep.rows[c.index] for c in sweep.cases]
     failed = sum(row["status"] != "pending" and not row["success"] for row in rows)
     note = f" ({failed} of {len(rows)} cases failed or did not converge)" if failed else ""
@@ -45,9 +45,7 @@ def plot_sweep(sweep: Sweep) -> Figure:
     x, labels = _positions(variation.values)
     ok = np.array([row["status"] != "error" and row.get("J") is not None for row in rows])
     names = sweep.control_names
-    figure, axes = plt.subplots(
-        1 + len(names), 1, sharex=True, figsize=(7, 2.6 + 1.6 * len(names)), constrained_layout=True
-    )
+    axes = stacked_axes(1 + len(names), 1.6)
     top = axes[0]
     for column, style in (
         ("J", {"marker": "o", "color": "C0"}),
@@ -72,12 +70,16 @@ def plot_sweep(sweep: Sweep) -> Figure:
     top.set_ylabel("J")
     top.legend(fontsize="small")
     top.set_title(f"{sweep.cases[0].problem.name}: {len(rows)} cases{note}", fontsize="medium")
+    horizon = max(case.problem.horizon for case in sweep.cases)
     for ax, name in zip(axes[1:], names):
         points = [(xi, t) for xi, row, good in zip(x, rows, ok) if good for t in row.get(f"switches.{name}") or []]
         ax.plot([p[0] for p in points], [p[1] for p in points], "o", color="C1", ms=4)
+        ax.set_ylim(0, horizon)  # a switching time lies in [0, T]
+        if not points:
+            ax.text(0.5, 0.5, "no switch", transform=ax.transAxes, ha="center", va="center", color="0.5")
         ax.set_ylabel(f"{name}\nswitches [h]")
     _axis(axes[-1], variation, x, labels)
-    return figure
+    return cast("Figure", top.figure)
 
 
 def _heat_map(sweep: Sweep, rows: list[dict[str, Any]], note: str) -> Figure:
