@@ -169,16 +169,8 @@ def replaceable(directory: Path, marker: str) -> bool:
             return False
     except OSError as error:
         raise write_error(directory, error) from None
-    try:
-        summary = json.loads(read_bounded(directory / marker, MAX_RESULT_FILE_BYTES, "summary"))
-    except (SpecError, ValueError):
-        summary = None
-    if not (isinstance(summary, dict) and "popocp_version" in summary):
-        raise SpecError(
-            f"cannot write: a directory that is not a popocp result (no {marker} of one) is in the "
-            "way; choose another -o or remove it",
-            source=str(directory),
-        )
+    if read_output(directory, marker) is None:
+        raise in_the_way(directory, marker)
     if not os.access(directory, os.W_OK | os.X_OK):  # its files could not be removed once the new one is in place
         raise SpecError(
             "cannot write: the result in the way is read-only (no write permission); choose another -o or make "
@@ -186,6 +178,34 @@ def replaceable(directory: Path, marker: str) -> bool:
             source=str(directory),
         )
     return True
+
+
+#: The file that marks each kind of popocp output directory (a JSON object with ``popocp_version``), and the
+#: kind's name in messages.
+OUTPUT_KINDS = {"summary.json": "result", "closed_loop.json": "closed-loop study", "sweep.json": "sweep"}
+
+
+def read_output(directory: Path, marker: str) -> dict[str, Any] | None:
+    """The marker file ``directory / marker`` of a popocp output, a JSON object with ``popocp_version``; None if
+    the directory has no such file."""
+    try:
+        found = json.loads(read_bounded(directory / marker, MAX_RESULT_FILE_BYTES, marker))
+    except (SpecError, ValueError):
+        return None
+    return found if isinstance(found, dict) and "popocp_version" in found else None
+
+
+def in_the_way(directory: Path, marker: str) -> SpecError:
+    """The error for a non-empty ``directory`` that is not a popocp output of the kind of ``marker``
+    (:data:`OUTPUT_KINDS`); it names the other kind of popocp output that the directory is, if it is one."""
+    wanted = OUTPUT_KINDS[marker]
+    other = next((m for m in OUTPUT_KINDS if m != marker and read_output(directory, m) is not None), None)
+    what = (
+        f"a popocp {OUTPUT_KINDS[other]} ({other}), not a {wanted} ({marker}),"
+        if other
+        else f"a directory that is not a popocp {wanted} (no {marker} of one)"
+    )
+    return SpecError(f"cannot write: {what} is in the way; choose another -o or remove it", source=str(directory))
 
 
 def file_hashes(directory: Path) -> dict[str, str]:

@@ -433,8 +433,29 @@ def test_a_directory_in_the_way_is_refused_before_any_solve(capsys, tmp_path, co
     (mine / "notes.txt").write_text("precious")
     code, out, err = run(capsys, [command, PAPER, "-o", mine])
     assert code == 2 and "start" not in out and "start" not in err  # no solve was announced
-    assert_one_error_line(err, str(mine), "not a popocp result")
+    kind = {"solve": "result (no summary.json", "closed-loop": "closed-loop study (no closed_loop.json"}[command]
+    assert_one_error_line(err, str(mine), f"a directory that is not a popocp {kind} of one) is in the way")
     assert (mine / "notes.txt").read_text() == "precious" and sorted(p.name for p in tmp_path.iterdir()) == ["mine"]
+
+
+def test_another_kind_of_popocp_output_in_the_way_is_named(capsys, tmp_path):
+    """A sweep's directory given to solve, a solve's to sweep or closed-loop: the message says what is there."""
+    kinds = {"result": "summary.json", "closed-loop study": "closed_loop.json", "sweep": "sweep.json"}
+    for kind, marker in kinds.items():
+        (tmp_path / kind).mkdir()
+        (tmp_path / kind / marker).write_text('{"popocp_version": "0.2.0"}')
+    for command, wanted, other in [
+        ("solve", "result", "sweep"),
+        ("closed-loop", "closed-loop study", "result"),
+        ("sweep", "sweep", "result"),
+        ("sweep", "sweep", "closed-loop study"),
+    ]:
+        vary = ["--vary", "epsilon=1e-3,1e-2"] if command == "sweep" else []
+        code, out, err = run(capsys, [command, PAPER, *vary, "-o", tmp_path / other])
+        assert code == 2 and "start" not in out, (command, other)
+        message = f"a popocp {other} ({kinds[other]}), not a {wanted} ({kinds[wanted]}), is in the way"
+        assert_one_error_line(err, str(tmp_path / other), message)
+    assert sorted(p.name for p in (tmp_path / "sweep").iterdir()) == ["sweep.json"]
 
 
 @pytest.mark.parametrize("command", ["solve", "closed-loop"])

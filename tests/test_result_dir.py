@@ -72,7 +72,7 @@ def test_save_refuses_to_replace_a_directory_that_is_not_a_result(result, tmp_pa
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "notes.txt").write_text("precious")
-    with pytest.raises(SpecError, match="not a popocp result"):
+    with pytest.raises(SpecError, match=r"a directory that is not a popocp result \(no summary.json of one\)"):
         result.save(mine)
     assert (mine / "notes.txt").read_text() == "precious"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine"]
@@ -248,7 +248,11 @@ def test_a_corrupt_summary_is_refused(saved, content):
 
 
 def test_not_a_result_directory(tmp_path):
-    assert "not a result directory (no summary.json)" in load_error(tmp_path).reason
+    assert load_error(tmp_path).reason == "not a result directory (no summary.json)"
+    (tmp_path / "sweep.json").write_text('{"popocp_version": "0.2.0", "rows": []}')  # what a sweep writes first
+    assert load_error(tmp_path).reason == (
+        "a popocp sweep (sweep.json), not a result directory (no summary.json); its cases are results, in cases/<id>/"
+    )
 
 
 @pytest.mark.parametrize("command", [["check"], ["simulate", "--robots", "10"]])

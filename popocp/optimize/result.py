@@ -15,9 +15,11 @@ import yaml
 from popocp._version import __version__
 from popocp.errors import SpecError, quote
 from popocp.io import (
+    OUTPUT_KINDS,
     file_hashes,
     read_bounded,
     read_controls_csv,
+    read_output,
     write_atomic,
     write_controls_csv,
     write_directory,
@@ -319,7 +321,10 @@ class Result:
         directory = Path(directory)
         summary_path = directory / "summary.json"
         if not summary_path.is_file():
-            raise SpecError("not a result directory (no summary.json)", source=str(directory))
+            other = next((m for m in OUTPUT_KINDS if read_output(directory, m) is not None), None)
+            found = f"a popocp {OUTPUT_KINDS[other]} ({other}), " if other else ""
+            inside = "; its cases are results, in cases/<id>/" if other == "sweep.json" else ""
+            raise SpecError(f"{found}not a result directory (no summary.json){inside}", source=str(directory))
         summary = _read_summary(summary_path)
         for name, digest in summary["files"].items():
             if Path(name).name != name:

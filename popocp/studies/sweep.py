@@ -44,7 +44,7 @@ import numpy as np
 
 from popocp._version import __version__
 from popocp.errors import SpecError, shorten
-from popocp.io import read_bounded, write_atomic, write_directory, write_json
+from popocp.io import in_the_way, read_bounded, read_output, write_atomic, write_directory, write_json
 from popocp.spec.limits import MAX_RESULT_FILE_BYTES, MAX_ROBOTS
 from popocp.studies.cases import Case, Variation, build_cases, combine
 from popocp.studies.executor import Executor, TaskError
@@ -472,16 +472,9 @@ def _claim(directory: Path, resume: bool) -> None:
         if not directory.is_dir():
             raise SpecError("cannot write: exists and is not a directory", source=str(directory))
         if any(directory.iterdir()):
-            try:
-                earlier = json.loads(read_bounded(directory / "sweep.json", MAX_RESULT_FILE_BYTES, "sweep"))
-            except (SpecError, ValueError):
-                earlier = None
-            if not (isinstance(earlier, dict) and "popocp_version" in earlier):
-                raise SpecError(
-                    "cannot write: a directory that is not a popocp sweep (no sweep.json of one) is in "
-                    "the way; choose another -o or remove it",
-                    source=str(directory),
-                )
+            earlier = read_output(directory, "sweep.json")
+            if earlier is None:
+                raise in_the_way(directory, "sweep.json")
             if not resume:
                 raise SpecError(
                     f"holds an earlier sweep ({earlier.get('status', '?')}): --resume continues it "
