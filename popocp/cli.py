@@ -501,7 +501,6 @@ def _sweep(args) -> int:
 
     workers = check_workers(args.workers, args.scheduler)
     executor = Executor(workers, args.scheduler, announce=_announce, dashboard=args.dashboard)
-    executor.start_early()  # its imports run beside the validation of the cases
     problem = _load(args)
     directory = output_directory(args.output, Path("runs") / f"{problem.name}-sweep")
     sweep = prepare(

@@ -155,8 +155,10 @@ def test_two_workers_give_the_numbers_of_one(with_terms):
     problem, controls = with_terms
     one = simulate(problem, controls, robots=4_000, seed=3, chunk=1_000, workers=1)
     lines = []
-    two = simulate(problem, controls, robots=4_000, seed=3, chunk=1_000, workers=2, announce=lines.append)
-    assert lines and "2 local worker processes" in lines[0]
+    two = simulate(
+        problem, controls, robots=4_000, seed=3, chunk=1_000, workers=2, dashboard=True, announce=lines.append
+    )
+    assert lines and lines[0].startswith("running on 2 local worker processes; dashboard http://127.0.0.1:")
     assert (one.J_mc, one.standard_error, one.lost, one.terms) == (two.J_mc, two.standard_error, two.lost, two.terms)
     for a, b in zip(one.snapshots, two.snapshots):
         np.testing.assert_array_equal(a.histogram, b.histogram)

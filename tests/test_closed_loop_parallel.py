@@ -46,6 +46,7 @@ def test_two_workers_give_the_serial_numbers_bit_for_bit(spec, tmp_path, capsys)
                 "--estimate",
                 "--workers",
                 workers,
+                "--dashboard",
                 "--no-figures",
                 "-o",
                 str(out),
@@ -54,7 +55,9 @@ def test_two_workers_give_the_serial_numbers_bit_for_bit(spec, tmp_path, capsys)
         assert code == 0
         summaries[workers] = json.loads((out / "closed_loop.json").read_text())
         schedules[workers] = (out / "controls_closed_loop.csv").read_bytes()
-    assert "2 local worker processes" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "popocp: no dashboard: the tasks run in this process" in out  # --workers 1
+    assert "popocp: running on 2 local worker processes; dashboard http://127.0.0.1:" in out
     serial, parallel = summaries["1"], summaries["2"]
     for policy in ("open_loop", "closed_loop", "closed_loop_estimated"):
         assert len(serial[policy]["J"]) == 4

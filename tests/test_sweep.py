@@ -20,7 +20,7 @@ from popocp.errors import SpecError
 from popocp.studies.cases import combine, parse_variation
 from popocp.studies.sweep import prepare
 
-from .conftest import PAPER_SPEC, start_interruptible
+from .conftest import PAPER_SPEC, ROOT, start_interruptible
 
 distributed = pytest.importorskip("distributed")
 
@@ -69,7 +69,7 @@ def cluster():
     import logging
 
     with distributed.LocalCluster(
-        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=logging.ERROR
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR
     ) as local:
         yield local
 
@@ -422,26 +422,31 @@ def test_a_local_cluster_serves_a_dashboard_only_when_asked_and_then_on_127_0_0_
     """Dask's default dashboard listens on every interface; a local cluster's is off, or bound to 127.0.0.1.
 
     The sockets are read from /proc/net/tcp (Linux), since Dask's link names 127.0.0.1 however it is bound.
-    The executor is started early (:meth:`Executor.start_early`), as ``popocp sweep`` does, and its workers
-    still run tasks.
+    The scheduler's HTTP server (its port from ``scheduler_info``) answers ``/status``, the dashboard's page,
+    only when the dashboard is asked for; ``/health`` in both cases.
     """
     if not Path("/proc/net/tcp").exists():
         pytest.skip("reads the listening sockets from /proc/net/tcp (Linux)")
     script = (
-        "import json\n"
+        "import json, urllib.error, urllib.request\n"
         "from popocp.studies.executor import Executor\n"
+        "def answer(port, page):\n"
+        "    try:\n"
+        "        return urllib.request.urlopen(f'http://127.0.0.1:{port}/{page}', timeout=20).status\n"
+        "    except urllib.error.HTTPError as error:\n"
+        "        return error.code\n"
         "found = []\n"
         "for dashboard in (False, True):\n"
         "    lines = []\n"
         "    executor = Executor(workers=2, dashboard=dashboard, announce=lines.append)\n"
-        "    executor.start_early()\n"
         "    with executor:\n"
         "        link = executor.dashboard_link\n"
-        "        port = int(link.rsplit(':', 1)[1].split('/')[0]) if link else None\n"
+        "        port = executor._client.scheduler_info()['services']['dashboard']\n"
+        "        pages = [answer(port, 'status'), answer(port, 'health')]\n"
         "        table = open('/proc/net/tcp').read().splitlines()[1:]\n"
         "        listening = [row.split()[1] for row in table if row.split()[3] == '0A']\n"
         "        values = sorted(v for _, v in executor.map(abs, [-1, -2]))\n"
-        "    found.append([link, port, listening, lines, values])\n"
+        "    found.append([link, port, listening, lines, values, pages])\n"
         "print(json.dumps(found))\n"
     )
     environment = {k: v for k, v in os.environ.items() if k != "MALLOC_TRIM_THRESHOLD_"}  # see the test above
@@ -449,14 +454,36 @@ def test_a_local_cluster_serves_a_dashboard_only_when_asked_and_then_on_127_0_0_
         [sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=False, env=environment
     )
     assert proc.returncode == 0, proc.stderr
-    (off_link, _, _, off_lines, off_values), (link, port, listening, lines, values) = json.loads(
-        proc.stdout.splitlines()[-1]
-    )
+    (off_link, off_port, off_listening, off_lines, off_values, off_pages), on = json.loads(proc.stdout.splitlines()[-1])
+    link, port, listening, lines, values, pages = on
+    assert off_pages == [404, 200] and pages == [200, 200]  # no dashboard page unless asked; /health always
+    assert [a for a in off_listening if int(a.split(":")[1], 16) == off_port] == [f"0100007F:{off_port:04X}"]
     assert off_link is None and off_values == values == [1, 2]
     assert off_lines == ["running on 2 local worker processes"]
     assert link.startswith("http://127.0.0.1:") and lines == [f"running on 2 local worker processes; dashboard {link}"]
     bound = [address for address in listening if int(address.split(":")[1], 16) == port]
     assert bound == [f"0100007F:{port:04X}"]  # 127.0.0.1 only (little-endian hex), not 00000000: every interface
+    assert link == f"http://127.0.0.1:{port}/status"
+
+
+def test_a_dashboard_without_bokeh_is_refused_at_once_and_in_this_process_it_is_a_note(monkeypatch, capsys, tmp_path):
+    import importlib.util
+
+    from popocp.studies.executor import Executor
+
+    lines: list[str] = []
+    Executor(workers=1, dashboard=True, announce=lines.append)
+    assert lines == ["no dashboard: the tasks run in this process (a dashboard is a local cluster's)"]
+    code, out, _ = sweep_cli(capsys, "--vary", "epsilon=1e-3", "--workers", 1, "--dashboard", "-o", tmp_path / "one")
+    assert code == 0 and "popocp: no dashboard: the tasks run in this process" in out
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "bokeh" else find_spec(name, *a))
+    with pytest.raises(SpecError, match=r"^--dashboard: needs bokeh, which is not installed: pip install"):
+        Executor(workers=2, dashboard=True)
+    code, out, err = sweep_cli(capsys, "--vary", "epsilon=1e-3", "--workers", 2, "--dashboard", "-o", tmp_path / "two")
+    assert code == 2 and out == "" and err.count("\n") == 1
+    assert err.startswith("popocp: error: --dashboard: needs bokeh")
+    assert not (tmp_path / "two").exists()
 
 
 @pytest.mark.parametrize("starts", [(), SEVERAL_STARTS], ids=["one start", "several starts"])
@@ -557,4 +584,38 @@ def test_the_sweep_figure_shows_each_rows_values_and_switching_times_on_zero_to_
     assert all(ax.get_ylim() == (0.0, 3.0) for ax in panels)  # the horizon T = 3 h
     assert [t.get_text() for t in panels[1].texts] == ["no switch"] and not panels[0].texts
     assert panels[-1].get_xscale() == "log"
+    plt.close(figure)
+
+
+def test_the_sweep_figure_keeps_slanted_names_inside_and_has_no_switch_panels_for_a_stationary_design():
+    import matplotlib.pyplot as plt
+
+    schemes = prepare(popocp.load(PAPER_SPEC, SMALL[1::2]), ["discretization.scheme=upwind1,upwind3,upwind5"])
+    failed = prepare(popocp.load(PAPER_SPEC, SMALL[1::2]), ["epsilon=1e-3,1e-2"])
+    stationary = prepare(popocp.load(ROOT / "problems" / "stationary_coverage.yaml"), ["epsilon=1e-3,1e-2"])
+    for sweep, good in ((schemes, True), (failed, False), (stationary, True)):
+        for case in sweep.cases:
+            sweep.rows[case.index] = {
+                **sweep.pending_row(case),
+                **(
+                    {"status": "Solve_Succeeded", "success": True, "J": 1.0, "J_eps": 1.0, "J_fine": 1.0}
+                    if good
+                    else {"status": "error", "success": False, "message": "ValueError: broken"}
+                ),
+                **{f"switches.{name}": [] for name in sweep.control_names},
+            }
+    figure = schemes.plot()
+    figure.canvas.draw()
+    renderer = figure.canvas.get_renderer()
+    bottom = figure.axes[-1]
+    texts = [bottom.xaxis.label, *bottom.get_xticklabels()]
+    assert [t.get_text() for t in texts] == ["discretization.scheme", "upwind1", "upwind3", "upwind5"]
+    assert all(t.get_window_extent(renderer).y0 >= 0 for t in texts)  # inside the figure, not cut off below it
+    plt.close(figure)
+    figure = failed.plot()
+    assert "2 of 2 cases failed" in figure.axes[0].get_title()
+    assert not any(ax.texts for ax in figure.axes)  # "no switch" would claim what was not computed
+    plt.close(figure)
+    figure = stationary.plot()
+    assert len(figure.axes) == 1  # J only: a stationary design has no switching times
     plt.close(figure)

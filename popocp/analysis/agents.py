@@ -398,7 +398,7 @@ def simulate(
     motion = robot_motion(problem, dt, robots)
     edges = _bin_edges(problem, bins)
     if len(sizes) == 1:
-        if announce is not None and (scheduler is not None or (workers or 1) > 1):
+        if announce is not None and (scheduler is not None or (workers or 1) > 1 or dashboard):
             announce(f"{robots:,} robots are one chunk (at most {chunk:,}): they run in this process, not on Dask")
         total = _run_chunk(problem, controls, robots, seed, motion, edges, keep=True)
     else:

@@ -376,7 +376,6 @@ def closed_loop(
     check_settings(problem, robots, replicas, replan_every, seed, observe, estimate)
     workers = check_workers(1 if workers is None and scheduler is None else workers, scheduler, source="closed loop")
     executor = Executor(workers, scheduler, announce=announce, dashboard=dashboard)
-    executor.start_early()  # its imports run beside the first plan's solve
     moving = robots * replicas * (3 if estimate else 2)  # every policy's robots, for the limits
     try:
         motion = robot_motion(problem, dt, moving)

@@ -76,15 +76,17 @@ def import_quietly(name: str) -> None:
 STACK_MARGINS = (0.85, 0.15, 0.5, 0.35, 0.12)
 
 
-def stacked_axes(rows: int, row_height: float, width: float = 7.0) -> np.ndarray:
+def stacked_axes(rows: int, row_height: float, width: float = 7.0, bottom: float | None = None) -> np.ndarray:
     """A new figure with a column of ``rows`` axes that share x, ``row_height`` inches each.
 
-    The margins are fixed in inches (:data:`STACK_MARGINS`) instead of a layout engine's, which
-    would measure every label on each draw: the figures of a solve are drawn about twice as fast.
+    The margins are fixed in inches (:data:`STACK_MARGINS`; ``bottom`` in inches instead of its own, for
+    taller tick labels) instead of a layout engine's, which would measure every label on each draw: the
+    figures of a solve are drawn about twice as fast.
     """
     import matplotlib.pyplot as plt
 
-    left, right, bottom, top, gap = STACK_MARGINS
+    left, right, default_bottom, top, gap = STACK_MARGINS
+    bottom = default_bottom if bottom is None else bottom
     height = rows * row_height + (rows - 1) * gap + bottom + top
     figure, axes = plt.subplots(rows, 1, sharex=True, figsize=(width, height), squeeze=False)
     figure.subplots_adjust(

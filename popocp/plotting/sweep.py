@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
-from popocp.plotting.figures import stacked_axes
+from popocp.plotting.figures import STACK_MARGINS, stacked_axes
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -20,7 +20,8 @@ def plot_sweep(sweep: Sweep) -> Figure:
     """J and the switching times against the varied key, or a heat map of J_fine for a product of two keys.
 
     With one key (or zipped keys, plotted against the first): a panel of J, J^ε and J_fine (and the robots'
-    J with its 95% interval, if the sweep ran them), then one panel per control with its switching times.
+    J with its 95% interval, if the sweep ran them), then one panel per control with its switching times on
+    [0, T] (none for a stationary design, which has no switching times).
     A numeric key varied over more than two decades, or as a log range, gets a log axis; a key of names
     (schemes, say) one tick per value. Cases that failed are left out (and counted in the title).
 
@@ -44,8 +45,9 @@ def plot_sweep(sweep: Sweep) -> Figure:
     variation = sweep.variations[0]
     x, labels = _positions(variation.values)
     ok = np.array([row["status"] != "error" and row.get("J") is not None for row in rows])
-    names = sweep.control_names
-    axes = stacked_axes(1 + len(names), 1.6)
+    names = [] if all(case.problem.stationary for case in sweep.cases) else sweep.control_names  # no switches
+    slanted = 0.0 if labels is None else 0.5 * 0.075 * max(len(label) for label in labels)  # 30°, ~0.075 in a letter
+    axes = stacked_axes(1 + len(names), 1.6, bottom=STACK_MARGINS[2] + 0.1 + slanted if labels else None)
     top = axes[0]
     for column, style in (
         ("J", {"marker": "o", "color": "C0"}),
@@ -70,12 +72,12 @@ def plot_sweep(sweep: Sweep) -> Figure:
     top.set_ylabel("J")
     top.legend(fontsize="small")
     top.set_title(f"{sweep.cases[0].problem.name}: {len(rows)} cases{note}", fontsize="medium")
-    horizon = max(case.problem.horizon for case in sweep.cases)
+    horizon = max(case.problem.horizon for case in sweep.cases if not case.problem.stationary) if names else 0.0
     for ax, name in zip(axes[1:], names):
         points = [(xi, t) for xi, row, good in zip(x, rows, ok) if good for t in row.get(f"switches.{name}") or []]
         ax.plot([p[0] for p in points], [p[1] for p in points], "o", color="C1", ms=4)
         ax.set_ylim(0, horizon)  # a switching time lies in [0, T]
-        if not points:
+        if not points and ok.any():
             ax.text(0.5, 0.5, "no switch", transform=ax.transAxes, ha="center", va="center", color="0.5")
         ax.set_ylabel(f"{name}\nswitches [h]")
     _axis(axes[-1], variation, x, labels)

@@ -50,6 +50,7 @@ Dask is an optional extra: ``pip install 'popocp[dask]'``.
 from __future__ import annotations
 
 import heapq
+import importlib.util
 import logging
 import multiprocessing
 import os
@@ -189,7 +190,14 @@ class Executor:
         Called with one line: where the tasks run, and the dashboard's link when there is one.
     dashboard
         Serve Dask's dashboard for a local cluster, on ``127.0.0.1`` only (module docstring); its link is
-        announced. An existing cluster's (``scheduler``) is announced whatever this says.
+        announced. It needs bokeh (in the ``dask`` extra). An existing cluster's (``scheduler``) is announced
+        whatever this says; in this process there is none, and ``announce`` says so at once.
+
+    Raises
+    ------
+    SpecError
+        For bad ``workers`` or ``scheduler`` (:func:`check_workers`), or a local cluster's ``dashboard``
+        without bokeh installed.
 
     Examples
     --------
@@ -210,10 +218,16 @@ class Executor:
         self.scheduler = scheduler
         self.announce = announce
         self.dashboard = dashboard
+        if dashboard and self.parallel and scheduler is None and importlib.util.find_spec("bokeh") is None:
+            raise SpecError(
+                "needs bokeh, which is not installed: pip install 'popocp[dask]' (or pip install bokeh)",
+                source="--dashboard",
+            )
+        if dashboard and not self.parallel and announce is not None:
+            announce("no dashboard: the tasks run in this process (a dashboard is a local cluster's)")
         self._client: Any = None
         self._cluster: Any = None
         self._config: Any = None
-        self._forked: bool | None = None  # a local cluster's workers are forked from the fork server (start_early)
 
     @property
     def parallel(self) -> bool:
@@ -229,25 +243,13 @@ class Executor:
         link: str | None = self._client.dashboard_link
         return link
 
-    def start_early(self) -> None:
-        """Start what a local cluster forks its workers from (the fork server and its imports) now.
-
-        Call it before the work that comes ahead of the ``with`` block (a sweep validates its cases): the fork
-        server's imports then run beside that work, on another core, and the cluster starts sooner (by 0.3 to
-        0.5 s of 1.9 s on the development machine). Entering does it anyway; it does nothing in this process,
-        with a scheduler, or where the workers are spawned.
-        """
-        if self._forked is None and self.parallel and self.scheduler is None:
-            os.environ.setdefault("OMP_NUM_THREADS", "1")  # the local workers inherit it: one thread per solve
-            os.environ.setdefault("MPLBACKEND", "Agg")
-            self._forked = start_fork_server()
-
     def __enter__(self) -> Self:
         if not self.parallel:
             return self
+        os.environ.setdefault("OMP_NUM_THREADS", "1")  # the local workers inherit it: one thread per solve
+        os.environ.setdefault("MPLBACKEND", "Agg")
         config = dict(LOCAL_WORKER_CONFIG)
-        self.start_early()  # first: the fork server imports while Dask is imported here
-        if self._forked:
+        if self.scheduler is None and start_fork_server():  # first: it imports while Dask is imported here
             config["distributed.worker.multiprocessing-method"] = "forkserver"
         import dask
         from distributed import Client, LocalCluster

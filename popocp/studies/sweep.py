@@ -238,7 +238,6 @@ def sweep(
     >>> [row["J_fine"] for row in study.rows.values()]                                      # doctest: +SKIP
     """
     executor = Executor(workers, scheduler, announce=announce, dashboard=dashboard)
-    executor.start_early()  # its imports run beside the validation of the cases
     prepared = prepare(problem, vary, zipped=zipped, method=method, robots=robots, seed=seed, figures=figures)
     return run(prepared, directory, executor, resume=resume, announce=announce)
 
