@@ -132,6 +132,30 @@ def test_generator_against_the_assembled_matrix(path):
         np.testing.assert_allclose(generator.along(block), np.array([d @ block for d in directions]), atol=1e-14)
 
 
+@pytest.mark.parametrize("kind", ["uniform", "noise"])
+def test_one_generator_of_a_stacked_family_takes_its_first_blocks_made_once(kind, path):
+    """A family that stores its matrices as B copies gives one generator the first block, the same views each
+    time (made when the family is), acting exactly as the generator of a family of one copy."""
+    problem = two_state_problem(cells=12, intervals=4)
+    if kind == "noise":
+        data = {**problem.data, "states": [{**state, "diffusion": 0.05} for state in problem.data["states"]]}
+        problem = popocp.build_problem(data, problem.source)
+    disc = problem.discretize()
+    one, stacked = GeneratorFamily.build(disc, 0.07), GeneratorFamily.build(disc, 0.07, copies=3)
+    assert stacked.transport.shape[0] == 3 * disc.size and bool(stacked.diffusion) == (kind == "noise")
+    block = np.random.default_rng(5).normal(size=(disc.size, 3))
+    for transpose in (False, True):
+        u = np.array([0.3, 0.8])
+        first, again = stacked.at(u, transpose), stacked.at(0.5 * u, transpose)
+        assert first.transport is again.transport and first.transport.shape == (disc.size, disc.size)
+        assert all(
+            a is b for a, b in zip(first.scaled_transport + first.diffusion, again.scaled_transport + again.diffusion)
+        )
+        alone = one.at(u, transpose)
+        for apply in (lambda a, x: a @ x, lambda a, x: a.step(x)):
+            np.testing.assert_array_equal(apply(first, block), apply(alone, block))
+
+
 @pytest.mark.parametrize("kind", ["uniform", "zones", "noise"])
 def test_a_batch_of_generators_acts_as_each_generator_on_its_slice(kind, path):
     """``family.at(U)`` for ``(B, C)`` controls: slice b of ``(B, N*M, k)`` goes through ``A(u_b)``, exactly."""

@@ -22,7 +22,7 @@ off and applies exactly on both sides: ``E T(hA) E`` with ``E = exp((h/2) L)``
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, TypeVar, cast
 
 import numpy as np
@@ -184,7 +184,8 @@ class GeneratorFamily:
 
     Its sparse matrices are stored ``copies`` times on the diagonal, so that a batch of up to ``copies``
     generators takes its block-diagonal matrices as views (:meth:`CSR.leading`), and one generator the
-    first block.
+    first block, whose views are made once (``single``: the transport, its scaled copies and the diffusion's
+    factors, and their transposes), since a solve asks for one generator some ten thousand times.
     """
 
     transport: CSR
@@ -197,6 +198,20 @@ class GeneratorFamily:
     diffusion: tuple[CSR, ...] = ()
     diffusion_transpose: tuple[CSR, ...] = ()
     copies: int = 1
+    single: dict[bool, tuple[CSR, tuple[CSR, ...], tuple[CSR, ...]]] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        def first(matrices: tuple[CSR, ...]) -> tuple[CSR, ...]:
+            return tuple(self.blocks(matrix, 1) for matrix in matrices)
+
+        single = {
+            transpose: (self.blocks(transport, 1), first(scaled), first(diffusion))
+            for transpose, (transport, scaled, diffusion) in (
+                (False, (self.transport, self.scaled, self.diffusion)),
+                (True, (self.transport_transpose, self.scaled_transpose, self.diffusion_transpose)),
+            )
+        }
+        object.__setattr__(self, "single", single)  # derived once from the fields, never changed
 
     @property
     def per_control(self) -> np.ndarray:
@@ -249,20 +264,26 @@ class GeneratorFamily:
     def at(self, u: np.ndarray, transpose: bool = False) -> Generator:
         """``A(u)`` and its step (or their transposes) for one control value ``u`` (C,), or a batch ``(B, C)``."""
         switching = self.model.switching_matrix(u)
-        copies = 1 if switching.ndim == 3 else switching.shape[0]  # a batch's sparse matrices: block diagonal
-        transport, scaled, diffusion = (
-            (self.transport_transpose, self.scaled_transpose, self.diffusion_transpose)
-            if transpose
-            else (self.transport, self.scaled, self.diffusion)
-        )
+        if switching.ndim == 3:  # one generator: the first blocks, made once
+            transport, scaled, diffusion = self.single[transpose]
+        else:  # a batch's sparse matrices: block diagonal
+            copies = switching.shape[0]
+            stacked, stacked_scaled, stacked_diffusion = (
+                (self.transport_transpose, self.scaled_transpose, self.diffusion_transpose)
+                if transpose
+                else (self.transport, self.scaled, self.diffusion)
+            )
+            transport = self.blocks(stacked, copies)
+            scaled = tuple(self.blocks(matrix, copies) for matrix in stacked_scaled)
+            diffusion = tuple(self.blocks(matrix, copies) for matrix in stacked_diffusion)
         return Generator(
-            self.blocks(transport, copies),
-            tuple(self.blocks(matrix, copies) for matrix in scaled),
+            transport,
+            scaled,
             np.swapaxes(switching, -1, -2) if transpose else switching,
             self.per_control.transpose(0, 1, 3, 2) if transpose else self.per_control,
             self.h,
             self.profiles,
-            tuple(self.blocks(matrix, copies) for matrix in diffusion),
+            diffusion,
         )
 
 
