@@ -195,11 +195,16 @@ def read_output(directory: Path, marker: str) -> dict[str, Any] | None:
     return found if isinstance(found, dict) and "popocp_version" in found else None
 
 
+def output_kind(directory: Path) -> str | None:
+    """The marker (a key of :data:`OUTPUT_KINDS`) of the popocp output that ``directory`` is, if it is one."""
+    return next((marker for marker in OUTPUT_KINDS if read_output(directory, marker) is not None), None)
+
+
 def in_the_way(directory: Path, marker: str) -> SpecError:
     """The error for a non-empty ``directory`` that is not a popocp output of the kind of ``marker``
     (:data:`OUTPUT_KINDS`); it names the other kind of popocp output that the directory is, if it is one."""
     wanted = OUTPUT_KINDS[marker]
-    other = next((m for m in OUTPUT_KINDS if m != marker and read_output(directory, m) is not None), None)
+    other = output_kind(directory)
     what = (
         f"a popocp {OUTPUT_KINDS[other]} ({other}), not a {wanted} ({marker}),"
         if other

@@ -201,16 +201,7 @@ class GeneratorFamily:
     single: dict[bool, tuple[CSR, tuple[CSR, ...], tuple[CSR, ...]]] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        def first(matrices: tuple[CSR, ...]) -> tuple[CSR, ...]:
-            return tuple(self.blocks(matrix, 1) for matrix in matrices)
-
-        single = {
-            transpose: (self.blocks(transport, 1), first(scaled), first(diffusion))
-            for transpose, (transport, scaled, diffusion) in (
-                (False, (self.transport, self.scaled, self.diffusion)),
-                (True, (self.transport_transpose, self.scaled_transpose, self.diffusion_transpose)),
-            )
-        }
+        single = {transpose: self._sparse(transpose, 1) for transpose in (False, True)}
         object.__setattr__(self, "single", single)  # derived once from the fields, never changed
 
     @property
@@ -261,21 +252,26 @@ class GeneratorFamily:
         size = matrix.shape[0] // self.copies
         return matrix.leading(copies * size) if copies <= self.copies else matrix.leading(size).repeated(copies)
 
+    def _sparse(self, transpose: bool, copies: int) -> tuple[CSR, tuple[CSR, ...], tuple[CSR, ...]]:
+        """The transport, its scaled copies and the diffusion's factors (or their transposes) of ``copies``
+        generators (:meth:`blocks`)."""
+        transport, scaled, diffusion = (
+            (self.transport_transpose, self.scaled_transpose, self.diffusion_transpose)
+            if transpose
+            else (self.transport, self.scaled, self.diffusion)
+        )
+        return (
+            self.blocks(transport, copies),
+            tuple(self.blocks(matrix, copies) for matrix in scaled),
+            tuple(self.blocks(matrix, copies) for matrix in diffusion),
+        )
+
     def at(self, u: np.ndarray, transpose: bool = False) -> Generator:
         """``A(u)`` and its step (or their transposes) for one control value ``u`` (C,), or a batch ``(B, C)``."""
         switching = self.model.switching_matrix(u)
-        if switching.ndim == 3:  # one generator: the first blocks, made once
-            transport, scaled, diffusion = self.single[transpose]
-        else:  # a batch's sparse matrices: block diagonal
-            copies = switching.shape[0]
-            stacked, stacked_scaled, stacked_diffusion = (
-                (self.transport_transpose, self.scaled_transpose, self.diffusion_transpose)
-                if transpose
-                else (self.transport, self.scaled, self.diffusion)
-            )
-            transport = self.blocks(stacked, copies)
-            scaled = tuple(self.blocks(matrix, copies) for matrix in stacked_scaled)
-            diffusion = tuple(self.blocks(matrix, copies) for matrix in stacked_diffusion)
+        transport, scaled, diffusion = (  # one generator: the first blocks; a batch: block diagonal
+            self.single[transpose] if switching.ndim == 3 else self._sparse(transpose, switching.shape[0])
+        )
         return Generator(
             transport,
             scaled,

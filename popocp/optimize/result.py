@@ -17,9 +17,9 @@ from popocp.errors import SpecError, quote
 from popocp.io import (
     OUTPUT_KINDS,
     file_hashes,
+    output_kind,
     read_bounded,
     read_controls_csv,
-    read_output,
     write_atomic,
     write_controls_csv,
     write_directory,
@@ -321,7 +321,7 @@ class Result:
         directory = Path(directory)
         summary_path = directory / "summary.json"
         if not summary_path.is_file():
-            other = next((m for m in OUTPUT_KINDS if read_output(directory, m) is not None), None)
+            other = output_kind(directory)
             found = f"a popocp {OUTPUT_KINDS[other]} ({other}), " if other else ""
             inside = "; its cases are results, in cases/<id>/" if other == "sweep.json" else ""
             raise SpecError(f"{found}not a result directory (no summary.json){inside}", source=str(directory))

@@ -46,8 +46,8 @@ def plot_sweep(sweep: Sweep) -> Figure:
     x, labels = _positions(variation.values)
     ok = np.array([row["status"] != "error" and row.get("J") is not None for row in rows])
     names = [] if all(case.problem.stationary for case in sweep.cases) else sweep.control_names  # no switches
-    slanted = 0.0 if labels is None else 0.5 * 0.075 * max(len(label) for label in labels)  # 30°, ~0.075 in a letter
-    axes = stacked_axes(1 + len(names), 1.6, bottom=STACK_MARGINS[2] + 0.1 + slanted if labels else None)
+    slanted = None if labels is None else 0.5 * 0.075 * max(len(label) for label in labels)  # 30°, ~0.075 in a letter
+    axes = stacked_axes(1 + len(names), 1.6, bottom=None if slanted is None else STACK_MARGINS[2] + 0.1 + slanted)
     top = axes[0]
     for column, style in (
         ("J", {"marker": "o", "color": "C0"}),
