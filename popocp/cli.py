@@ -206,7 +206,7 @@ def console() -> int:
 
     When the command has returned, every object still alive moves to the collector's permanent generation
     (:func:`gc.freeze`), so the collections of the interpreter's shutdown do not walk the objects of every
-    library loaded (126 000 after a solve with Dask imported). That saved 0.1 s at the end of a solve and 0.3 s
+    library loaded (126 000 with Dask and the solve stack imported). That saved 0.1 s at the end of a solve and 0.3 s
     after a sweep on Dask on the development machine. Nothing that popocp writes waits for a collection: its
     files are closed and in place before the command returns. :func:`main`, called from Python, leaves the
     collector as it is.
