@@ -9,7 +9,7 @@ import pytest
 from popocp.discretize.operators import casadi_interval_map
 from popocp.optimize.solve import reduced_problem
 
-from .conftest import two_state_problem
+from .conftest import ROOT, two_state_problem
 
 
 def small():
@@ -83,8 +83,12 @@ def test_discrete_duality_pairing_is_constant():
 
 
 def _variant(kind: str):
-    """The two-state problem with zones, noise, several RK4 steps per interval or a running term."""
+    """The two-state problem with zones, noise, several RK4 steps per interval or a running term; or five
+    controls (plane_gather on a small grid)."""
     import popocp
+
+    if kind == "five controls":
+        return popocp.load(ROOT / "problems" / "plane_gather.yaml", ["discretization.cells=8", "intervals=9"])
 
     problem = two_state_problem(cells=24, intervals=9)
     data = {**problem.data}
@@ -99,21 +103,29 @@ def _variant(kind: str):
         data["transcription"] = {"steps_per_interval": 3}
     elif kind == "running":
         data["objective"] = {"running": {"weight": {"b": "exp(-(x-2)**2)"}}, "terminal": {"weight": {"b": "x"}}}
+    elif kind == "running target":  # a running term with curvature: one owner holds every column
+        data["objective"] = {"running": {"target": {"density": "exp(-(x-2)**2)"}}, "terminal": {"weight": {"b": "x"}}}
     return popocp.build_problem(data, "two_state.yaml")
 
 
-@pytest.mark.parametrize("kind", ["uniform", "zones", "noise", "steps", "running"])
+@pytest.mark.parametrize("kind", ["uniform", "zones", "noise", "steps", "running", "running target", "five controls"])
 def test_the_hessian_on_several_threads_is_the_one_thread_hessian_bit_for_bit(kind, monkeypatch):
-    """Column groups of one column, on two and three threads: every group steps its columns on its own."""
+    """Owners of blocks of two intervals, on two and three threads: each steps its columns on its own.
+
+    With five controls, a product of a column with the adjoint's derivatives gave other last bits in a wider
+    block of columns (numpy's matmul here); the blocks of :data:`CROSS_INTERVALS` keep their shape whatever
+    the owners."""
     from popocp.optimize import reduced as reduced_module
 
     problem = _variant(kind)
     reduced = reduced_problem(problem)
-    controls = np.random.default_rng(8).uniform(0.1, 0.9, size=(problem.intervals, 2))
+    n_controls = reduced.operators.n_controls
+    controls = np.random.default_rng(8).uniform(0.1, 0.9, size=(problem.intervals, n_controls))
+    monkeypatch.setattr(reduced_module, "THREAD_COLUMNS", 1)
+    monkeypatch.setattr(reduced_module, "CROSS_INTERVALS", 2)
     with reduced_module.use_threads(1):
         alone = reduced.hessian(controls)
-    monkeypatch.setattr(reduced_module, "THREAD_COLUMNS", 1)
-    assert len(reduced_module._groups(problem.intervals * 2, 3)) == 3
+    assert len(reduced_module._owners(problem.intervals, n_controls, 3)) == 3
     for threads in (2, 3):
         with reduced_module.use_threads(threads):
             assert reduced_module.hessian_threads() == threads
@@ -141,6 +153,7 @@ def test_the_threads_of_a_hessian(monkeypatch):
     reduced_module.ThreadPool(1, None).run(lambda tag, group: seen.append((tag, group)), "x", [1, 2, 3])
     assert seen == [("x", 1), ("x", 2), ("x", 3)]  # one thread runs every group
     assert list(reduced_module.ThreadPool(1, None).map(str, [1, 2])) == ["1", "2"]
-    assert reduced_module._groups(10, 4) == [slice(0, 10)]  # fewer than THREAD_COLUMNS per group: one
-    groups = reduced_module._groups(100, 3)
-    assert [g.stop - g.start for g in groups] == [33, 34, 33] and groups[0].start == 0 and groups[-1].stop == 100
+    assert reduced_module._owners(5, 2, 4) == [[range(5)]]  # fewer than THREAD_COLUMNS columns an owner: one
+    owners = reduced_module._owners(50, 2, 3)  # 7 blocks of 8 intervals (the last of 2), dealt as a snake
+    assert [[block.start // 8 for block in owned] for owned in owners] == [[0, 5, 6], [1, 4], [2, 3]]
+    assert sorted(k for owned in owners for block in owned for k in block) == list(range(50))

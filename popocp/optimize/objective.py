@@ -405,6 +405,11 @@ class DiscreteObjective:
         )
         return gradient
 
+    @property
+    def running_is_linear(self) -> bool:
+        """Every running term is linear in ρ (or there is none): the running terms add no curvature."""
+        return all(t.linear for t in self.running)
+
     def running_curvature(self, k: int, intervals: int, rho: np.ndarray, directions: np.ndarray) -> np.ndarray | None:
         """``c_k Σ_terms ∇²φ(ρ_k) @ directions``; None where every running term is linear."""
         parts = [c for t in self.running if (c := t.curvature(rho, directions)) is not None]

@@ -38,6 +38,7 @@ adjoint sweep.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 import os
@@ -266,44 +267,31 @@ class Point:
     def hessian(self) -> np.ndarray:
         """Exact ``∂²J^ε/∂u²``, shape ``(K*C, K*C)`` with index ``k*C + c``.
 
-        The sensitivity columns step through ``P(u_l)`` in up to :func:`hessian_threads` groups, each on
-        a thread of its own (the sparse and dense products release the GIL); a column's numbers do not
-        depend on its group.
+        The sensitivity columns of the intervals are shared among up to :func:`hessian_threads` owners
+        (:func:`_owners`), each stepping its own columns through every later interval on a thread of its own
+        (the sparse and dense products release the GIL), without waiting for the others; a column's numbers do
+        not depend on its owner.
         """
         with _threads(hessian_threads()) as pool:
             return self._hessian(pool)
 
     def _hessian(self, pool: ThreadPool) -> np.ndarray:
-        problem, controls = self.problem, self.controls
-        operators = problem.operators
-        n_controls = operators.n_controls
-        size = problem.intervals * n_controls
-        states = self.states
-        hessian = np.zeros((size, size))
-        sensitivities = np.zeros((states.shape[1], size))  # column (k, c): ∂ρ_l/∂u_{k,c}
-        work = np.empty((3, sensitivities.size))  # a group's columns and their steps: its columns' part of each row
-        rows, cols = np.triu_indices(n_controls)
+        problem = self.problem
+        n_controls, size = problem.operators.n_controls, problem.intervals * problem.operators.n_controls
         objective = problem.objective
-        for l, (u, (firsts, q, second)) in enumerate(zip(controls, self._step_derivatives(pool))):  # noqa: E741 (l: S_l)
-            a = operators.at(u)
-            done = l * n_controls
-            if objective.running and done:  # c_l S_lᵀ ∇²φ S_l; S_l is zero beyond the first l intervals
-                earlier = sensitivities[:, :done]
-                running = objective.running_curvature(l, problem.intervals, states[l], earlier)
-                if running is not None:
-                    hessian[:done, :done] += _symmetric(earlier.T @ running)
-            block = slice(done, done + n_controls)
-            diagonal = np.zeros((n_controls, n_controls))
-            diagonal[rows, cols] = second
-            diagonal[cols, rows] = diagonal[rows, cols]
-            hessian[block, block] = diagonal
-            if done:
-                cross = sensitivities[:, :done].T @ q  # (done, C)
-                hessian[:done, block] = cross
-                hessian[block, :done] = cross.T
-                pool.run(_step_columns, a, sensitivities, problem.steps, work, _groups(done, pool.threads))
-            sensitivities[:, block] = firsts
-        curvature = objective.terminal_curvature(states[-1], sensitivities)  # sensitivities: ∂ρ_K/∂u
+        hessian = np.zeros((size, size))
+        derivatives = list(self._step_derivatives(pool))
+        rows, cols = _pairs(n_controls)
+        for l, (_, _, second) in enumerate(derivatives):  # noqa: E741 (l: the interval, as in S_l)
+            block = hessian[l * n_controls : (l + 1) * n_controls, l * n_controls : (l + 1) * n_controls]
+            block[rows, cols] = second
+            block[cols, rows] = second
+        # A running term with curvature pairs every column with every other at every boundary: one owner then.
+        owners = _owners(problem.intervals, n_controls, pool.threads if objective.running_is_linear else 1)
+        sensitivities = np.empty((self.states.shape[1], size))  # ∂ρ_K/∂u, column k*C + c, filled by the owners
+        pool.run(self._sweep, derivatives, hessian, sensitivities, owners)
+        states = self.states
+        curvature = objective.terminal_curvature(states[-1], sensitivities)
         if objective.running:
             running = objective.running_curvature(problem.intervals, problem.intervals, states[-1], sensitivities)
             if running is not None:
@@ -312,6 +300,66 @@ class Point:
             hessian += _symmetric(sensitivities.T @ curvature)
         hessian[np.diag_indices(size)] -= problem.objective.control_hessian_diagonal()
         return hessian
+
+    def _sweep(
+        self,
+        derivatives: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+        hessian: np.ndarray,
+        sensitivities: np.ndarray,
+        owned: list[range],
+    ) -> None:
+        """The cross blocks of the Hessian in the rows of the blocks of intervals ``owned``, and their columns of
+        ``∂ρ_K/∂u``.
+
+        At every boundary l the owned columns ``S_l e_{k,c}`` (k < l) meet ``∂_d P(u_l)ᵀ p_{l+1}``, which gives
+        the blocks ``(k, l)`` and ``(l, k)``, one product for each block of intervals (:data:`CROSS_INTERVALS`),
+        whose shape does not depend on the owners: so neither do the numbers. Then the columns step through
+        ``P(u_l)``, and interval l's own columns ``∂_c P(u_l) ρ_l`` join them if it is owned. They live side by
+        side in one of three arrays (made once), the two others take the RK4 stages (:meth:`Generator.step`), so
+        stepping allocates nothing; a column joins by one copy of the columns into a free array, once per owned
+        interval. A running term's curvature at boundary l is added here, where one owner holds every column.
+        """
+        problem, states = self.problem, self.states
+        objective, operators, steps = problem.objective, problem.operators, problem.steps
+        n_controls, n_rows = operators.n_controls, states.shape[1]
+        joining = {k for block in owned for k in block}
+        arrays = np.empty((3, n_rows * n_controls * len(joining)))
+        cross = np.empty((n_controls * len(joining), n_controls))  # the owned rows of the Hessian's block column l
+        home: int | None = 0  # the array that holds the columns; None: an array of their own (after a diffusion)
+        columns = arrays[0, :0].reshape(n_rows, 0)
+        index = np.empty(0, dtype=np.intp)  # the Hessian's index k*C + c of every column
+        starts = np.cumsum([0, *(n_controls * len(block) for block in owned)])  # each block's first column
+        for l, (u, (firsts, q, _)) in enumerate(zip(self.controls, derivatives)):  # noqa: E741
+            block = slice(l * n_controls, (l + 1) * n_controls)
+            width = columns.shape[1]
+            if width:
+                if not objective.running_is_linear:  # c_l S_lᵀ ∇²φ S_l; one owner: the columns are 0 … l*C − 1
+                    running = cast("np.ndarray", objective.running_curvature(l, problem.intervals, states[l], columns))
+                    hessian[:width, :width] += _symmetric(columns.T @ running)
+                for first, stop in itertools.pairwise(starts):
+                    if first >= width:
+                        break
+                    np.matmul(columns[:, first : min(stop, width)].T, q, out=cross[first : min(stop, width)])
+                hessian[index, block] = cross[:width]
+                hessian[block, index] = cross[:width].T
+                a = operators.at(u)
+                for _ in range(steps):
+                    spare = [i for i in range(3) if i != home][:2]
+                    work = (
+                        arrays[spare[0], : columns.size].reshape(columns.shape),
+                        arrays[spare[1], : columns.size].reshape(columns.shape),
+                    )
+                    stepped = a.step(columns, work)
+                    home = spare[1] if stepped is work[1] else None
+                    columns = stepped
+            if l in joining:
+                free = next(i for i in range(3) if i != home)
+                joined = arrays[free, : n_rows * (width + n_controls)].reshape(n_rows, width + n_controls)
+                joined[:, :width] = columns
+                joined[:, width:] = firsts
+                columns, home = joined, free
+                index = np.concatenate([index, np.arange(block.start, block.stop)])
+        sensitivities[:, index] = columns
 
     def _step_derivatives(self, pool: ThreadPool) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Per interval l, in order: ``∂_c P(u_l) ρ_l`` and ``∂_c P(u_l)ᵀ p_{l+1}`` ``(N*M, C)``, and
@@ -358,8 +406,13 @@ class LastPoint:
 #: The environment variable that caps the threads of a Hessian (:func:`hessian_threads`).
 THREADS_VARIABLE = "POPOCP_NUM_THREADS"
 
-#: The fewest sensitivity columns a thread steps: fewer cost more in handing over than they save.
+#: The fewest sensitivity columns an owner of a Hessian's columns steps (:func:`_owners`): fewer cost more than
+#: a thread of their own saves.
 THREAD_COLUMNS = 32
+
+#: Intervals whose sensitivity columns go to one owner and meet the adjoint's derivatives in one product
+#: (:meth:`Point._sweep`): the product's shape, and so a column's numbers, do not depend on the owners.
+CROSS_INTERVALS = 8
 
 _THREADS: ContextVar[int | None] = ContextVar("popocp_hessian_threads", default=None)
 
@@ -368,8 +421,8 @@ _THREADS: ContextVar[int | None] = ContextVar("popocp_hessian_threads", default=
 DEFAULT_THREADS = 8
 
 #: The most threads a Hessian takes: a larger ``POPOCP_NUM_THREADS`` or :func:`use_threads` is taken as this.
-#: (It never starts more threads than it has groups of :data:`THREAD_COLUMNS` columns, and its memory does not
-#: depend on its threads.)
+#: (It never starts more threads than it has owners of columns, :func:`_owners`, and its memory does not depend
+#: on its threads.)
 MAX_THREADS = 64
 
 
@@ -439,32 +492,26 @@ def _threads(threads: int) -> Iterator[ThreadPool]:
         yield ThreadPool(threads, executor)
 
 
-def _groups(columns: int, threads: int) -> list[slice]:
-    """The first ``columns`` columns in up to ``threads`` slices of at least :data:`THREAD_COLUMNS` (one at least)."""
-    parts = max(1, min(threads, columns // THREAD_COLUMNS))
-    edges = np.linspace(0, columns, parts + 1).round().astype(int)
-    return [slice(int(start), int(stop)) for start, stop in itertools.pairwise(edges)]
+def _owners(intervals: int, n_controls: int, threads: int) -> list[list[range]]:
+    """The blocks of :data:`CROSS_INTERVALS` intervals whose sensitivity columns each of up to ``threads`` owners
+    steps, dealt out as a snake (0, 1, …, T−1, T−1, …, 0, 0, 1, …) so that the owners' work is about equal; at
+    least :data:`THREAD_COLUMNS` columns an owner."""
+    blocks = [range(k, min(k + CROSS_INTERVALS, intervals)) for k in range(0, intervals, CROSS_INTERVALS)]
+    parts = max(1, min(threads, len(blocks), intervals * n_controls // THREAD_COLUMNS))
+    owners: list[list[range]] = [[] for _ in range(parts)]
+    for number, block in enumerate(blocks):
+        turn, place = divmod(number, parts)
+        owners[place if turn % 2 == 0 else parts - 1 - place].append(block)
+    return owners
 
 
-def _step_columns(a: Generator, sensitivities: np.ndarray, steps: int, work: np.ndarray, group: slice) -> None:
-    """``steps`` steps of the columns ``group`` of ``sensitivities`` through ``a``, in place.
-
-    The columns and the arrays of their steps (:meth:`Generator.rk4`) are views of the part of each row of
-    ``work`` (``(3, sensitivities.size)``, made once per Hessian) that belongs to the columns of ``group``:
-    the steps allocate nothing, and the groups of one interval, which do not overlap, share ``work``
-    whatever their number.
-    """
-    rows, width = sensitivities.shape[0], group.stop - group.start
-    part = slice(rows * group.start, rows * group.stop)
-    columns, *spares = (row[part].reshape(rows, width) for row in work)
-    np.copyto(columns, sensitivities[:, group])
-    spare = (spares[0], spares[1])
-    for _ in range(steps):
-        stepped = a.step(columns, spare)
-        if stepped is spare[1]:  # the step wrote into the spare arrays: the one it read is spare now
-            spare = (spare[0], columns)
-        columns = stepped
-    sensitivities[:, group] = columns
+@functools.cache
+def _pairs(n_controls: int) -> tuple[np.ndarray, np.ndarray]:
+    """``numpy.triu_indices(n_controls)``, the pairs ``c ≤ d`` of the second derivatives, made once (read-only)."""
+    pairs = np.triu_indices(n_controls)
+    for index in pairs:
+        index.flags.writeable = False
+    return pairs
 
 
 def _symmetric(matrix: np.ndarray) -> np.ndarray:
@@ -544,7 +591,7 @@ def _rk4_derivatives(
     between the half steps of the diffusion.
     """
     controls = a.directions.shape[0]
-    rows, cols = np.triu_indices(controls)
+    rows, cols = _pairs(controls)
     first = np.zeros((*x.shape, controls))
     both = np.zeros((*x.shape, rows.size)) if second else None
     for _ in range(steps):
