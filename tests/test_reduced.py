@@ -103,18 +103,23 @@ def _variant(kind: str):
         data["transcription"] = {"steps_per_interval": 3}
     elif kind == "running":
         data["objective"] = {"running": {"weight": {"b": "exp(-(x-2)**2)"}}, "terminal": {"weight": {"b": "x"}}}
+    elif kind == "one control":  # a → b at rate u only: the products with the adjoint are matrix-vector ones
+        data["controls"] = data["controls"][:1]
+        data["transitions"] = [{"from": "a", "to": "b", "rate": "u"}]
     elif kind == "running target":  # a running term with curvature: one owner holds every column
         data["objective"] = {"running": {"target": {"density": "exp(-(x-2)**2)"}}, "terminal": {"weight": {"b": "x"}}}
     return popocp.build_problem(data, "two_state.yaml")
 
 
-@pytest.mark.parametrize("kind", ["uniform", "zones", "noise", "steps", "running", "running target", "five controls"])
+@pytest.mark.parametrize(
+    "kind", ["uniform", "zones", "noise", "steps", "running", "running target", "one control", "five controls"]
+)
 def test_the_hessian_on_several_threads_is_the_one_thread_hessian_bit_for_bit(kind, monkeypatch):
     """Owners of blocks of two intervals, on two and three threads: each steps its columns on its own.
 
     With five controls, a product of a column with the adjoint's derivatives gave other last bits in a wider
-    block of columns (numpy's matmul here); the blocks of :data:`CROSS_INTERVALS` keep their shape whatever
-    the owners."""
+    block of columns (numpy's matmul here), and with one control in a strided block than in a contiguous one:
+    the blocks of :data:`CROSS_INTERVALS` keep their shape and layout whatever the owners."""
     from popocp.optimize import reduced as reduced_module
 
     problem = _variant(kind)

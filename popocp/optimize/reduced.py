@@ -312,12 +312,14 @@ class Point:
         ``∂ρ_K/∂u``.
 
         At every boundary l the owned columns ``S_l e_{k,c}`` (k < l) meet ``∂_d P(u_l)ᵀ p_{l+1}``, which gives
-        the blocks ``(k, l)`` and ``(l, k)``, one product for each block of intervals (:data:`CROSS_INTERVALS`),
-        whose shape does not depend on the owners: so neither do the numbers. Then the columns step through
-        ``P(u_l)``, and interval l's own columns ``∂_c P(u_l) ρ_l`` join them if it is owned. They live side by
-        side in one of three arrays (made once), the two others take the RK4 stages (:meth:`Generator.step`), so
-        stepping allocates nothing; a column joins by one copy of the columns into a free array, once per owned
-        interval. A running term's curvature at boundary l is added here, where one owner holds every column.
+        the blocks ``(k, l)`` and ``(l, k)``: one product for each block of intervals (:data:`CROSS_INTERVALS`),
+        copied side by side first, so that neither its shape nor its layout depends on the owners, and neither
+        do the numbers (BLAS gave other last bits for a wider block, and for a strided one). Then the columns
+        step through ``P(u_l)``, and interval l's own columns ``∂_c P(u_l) ρ_l`` join them if it is owned. They
+        live side by side in one of three arrays (made once per owner), and the two others take the RK4 stages
+        (:meth:`Generator.step`), so that a uniform model without noise steps them without allocating; a column
+        joins by one copy of the columns into a free array, once per owned interval. A running term's curvature
+        at boundary l is added here, where one owner holds every column.
         """
         problem, states = self.problem, self.states
         objective, operators, steps = problem.objective, problem.operators, problem.steps
@@ -325,7 +327,8 @@ class Point:
         joining = {k for block in owned for k in block}
         arrays = np.empty((3, n_rows * n_controls * len(joining)))
         cross = np.empty((n_controls * len(joining), n_controls))  # the owned rows of the Hessian's block column l
-        home: int | None = 0  # the array that holds the columns; None: an array of their own (after a diffusion)
+        scratch = np.empty(n_rows * n_controls * CROSS_INTERVALS)  # one block's columns, side by side
+        home: int | None = 0  # the array that holds the columns; None: one of their own (a step with noise or zones)
         columns = arrays[0, :0].reshape(n_rows, 0)
         index = np.empty(0, dtype=np.intp)  # the Hessian's index k*C + c of every column
         starts = np.cumsum([0, *(n_controls * len(block) for block in owned)])  # each block's first column
@@ -339,7 +342,9 @@ class Point:
                 for first, stop in itertools.pairwise(starts):
                     if first >= width:
                         break
-                    np.matmul(columns[:, first : min(stop, width)].T, q, out=cross[first : min(stop, width)])
+                    part = scratch[: n_rows * (min(stop, width) - first)].reshape(n_rows, -1)
+                    np.copyto(part, columns[:, first : min(stop, width)])  # contiguous, whatever the owners hold
+                    np.matmul(part.T, q, out=cross[first : min(stop, width)])
                 hessian[index, block] = cross[:width]
                 hessian[block, index] = cross[:width].T
                 a = operators.at(u)
@@ -406,12 +411,12 @@ class LastPoint:
 #: The environment variable that caps the threads of a Hessian (:func:`hessian_threads`).
 THREADS_VARIABLE = "POPOCP_NUM_THREADS"
 
-#: The fewest sensitivity columns an owner of a Hessian's columns steps (:func:`_owners`): fewer cost more than
-#: a thread of their own saves.
+#: Sensitivity columns of a Hessian per owner of them at least (:func:`_owners`): fewer cost more than a thread
+#: of their own saves.
 THREAD_COLUMNS = 32
 
 #: Intervals whose sensitivity columns go to one owner and meet the adjoint's derivatives in one product
-#: (:meth:`Point._sweep`): the product's shape, and so a column's numbers, do not depend on the owners.
+#: (:meth:`Point._sweep`): the product's shape and layout, and so a column's numbers, do not depend on the owners.
 CROSS_INTERVALS = 8
 
 _THREADS: ContextVar[int | None] = ContextVar("popocp_hessian_threads", default=None)
@@ -421,8 +426,8 @@ _THREADS: ContextVar[int | None] = ContextVar("popocp_hessian_threads", default=
 DEFAULT_THREADS = 8
 
 #: The most threads a Hessian takes: a larger ``POPOCP_NUM_THREADS`` or :func:`use_threads` is taken as this.
-#: (It never starts more threads than it has owners of columns, :func:`_owners`, and its memory does not depend
-#: on its threads.)
+#: (It never starts more threads than it has owners of columns, :func:`_owners`, or batches of step derivatives,
+#: and its memory does not depend on its threads.)
 MAX_THREADS = 64
 
 
@@ -494,8 +499,8 @@ def _threads(threads: int) -> Iterator[ThreadPool]:
 
 def _owners(intervals: int, n_controls: int, threads: int) -> list[list[range]]:
     """The blocks of :data:`CROSS_INTERVALS` intervals whose sensitivity columns each of up to ``threads`` owners
-    steps, dealt out as a snake (0, 1, …, T−1, T−1, …, 0, 0, 1, …) so that the owners' work is about equal; at
-    least :data:`THREAD_COLUMNS` columns an owner."""
+    steps, dealt out as a snake (0, 1, …, T−1, T−1, …, 0, 0, 1, …), so that with many blocks the owners' work is
+    about equal; at most one owner per block and per :data:`THREAD_COLUMNS` columns of the Hessian."""
     blocks = [range(k, min(k + CROSS_INTERVALS, intervals)) for k in range(0, intervals, CROSS_INTERVALS)]
     parts = max(1, min(threads, len(blocks), intervals * n_controls // THREAD_COLUMNS))
     owners: list[list[range]] = [[] for _ in range(parts)]
