@@ -40,9 +40,12 @@ thread per process, and the tasks are plain functions of plain data (a spec as a
 CasADi functions are built inside the worker, never sent. Set ``OMP_NUM_THREADS=1`` where a remote worker starts
 (the local cluster's processes inherit it from here).
 
-A task that raises is reported as a :class:`TaskError` (its type and message), not re-raised, so one failed
-task does not stop the others. A task whose worker dies is rescheduled by Dask on another worker (the scheduler's
-``distributed.scheduler.allowed-failures`` times, 3 by default).
+A local cluster logs only Dask's critical messages: a worker whose last heartbeat met the scheduler closing
+printed a traceback at the end of a good sweep (about one run in thirty here), and what a user needs to know
+reaches them as a task's error or a worker's retry. A task that raises is reported as a :class:`TaskError` (its
+type and message), not re-raised, so one failed task does not stop the others. A task whose worker dies is
+rescheduled by Dask on another worker (the scheduler's ``distributed.scheduler.allowed-failures`` times, 3 by
+default).
 
 Dask is an optional extra: ``pip install 'popocp[dask]'``.
 """
@@ -267,7 +270,7 @@ class Executor:
                     processes=True,
                     dashboard_address=LOCAL_DASHBOARD,  # the scheduler's HTTP server (health, metrics) in any case
                     scheduler_kwargs={"dashboard": self.dashboard},
-                    silence_logs=logging.ERROR,
+                    silence_logs=logging.CRITICAL,  # not a worker's heartbeat racing the scheduler's close
                 )
                 self._client = Client(self._cluster)
         except (OSError, TimeoutError, ValueError) as error:
