@@ -324,16 +324,17 @@ class Point:
         problem, states = self.problem, self.states
         objective, operators, steps = problem.objective, problem.operators, problem.steps
         n_controls, n_rows = operators.n_controls, states.shape[1]
-        joining = {k for block in owned for k in block}
-        arrays = np.empty((3, n_rows * n_controls * len(joining)))
-        cross = np.empty((n_controls * len(joining), n_controls))  # the owned rows of the Hessian's block column l
+        joining = {k for intervals in owned for k in intervals}
+        # The Hessian's index k*C + c of every column, in the order they join (the first `width` have joined).
+        index = np.concatenate([np.arange(b.start * n_controls, b.stop * n_controls) for b in owned])
+        starts = np.cumsum([0, *(n_controls * len(intervals) for intervals in owned)])  # each block's first column
+        arrays = np.empty((3, n_rows * index.size))
+        cross = np.empty((index.size, n_controls))  # the owned rows of the Hessian's block column l
         scratch = np.empty(n_rows * n_controls * CROSS_INTERVALS)  # one block's columns, side by side
         home: int | None = 0  # the array that holds the columns; None: one of their own (a step with noise or zones)
         columns = arrays[0, :0].reshape(n_rows, 0)
-        index = np.empty(0, dtype=np.intp)  # the Hessian's index k*C + c of every column
-        starts = np.cumsum([0, *(n_controls * len(block) for block in owned)])  # each block's first column
         for l, (u, (firsts, q, _)) in enumerate(zip(self.controls, derivatives)):  # noqa: E741
-            block = slice(l * n_controls, (l + 1) * n_controls)
+            interval = slice(l * n_controls, (l + 1) * n_controls)  # interval l's rows and columns of the Hessian
             width = columns.shape[1]
             if width:
                 if not objective.running_is_linear:  # c_l S_lᵀ ∇²φ S_l; one owner: the columns are 0 … l*C − 1
@@ -345,8 +346,8 @@ class Point:
                     part = scratch[: n_rows * (min(stop, width) - first)].reshape(n_rows, -1)
                     np.copyto(part, columns[:, first : min(stop, width)])  # contiguous, whatever the owners hold
                     np.matmul(part.T, q, out=cross[first : min(stop, width)])
-                hessian[index, block] = cross[:width]
-                hessian[block, index] = cross[:width].T
+                hessian[index[:width], interval] = cross[:width]
+                hessian[interval, index[:width]] = cross[:width].T
                 a = operators.at(u)
                 for _ in range(steps):
                     spare = [i for i in range(3) if i != home][:2]
@@ -363,7 +364,6 @@ class Point:
                 joined[:, :width] = columns
                 joined[:, width:] = firsts
                 columns, home = joined, free
-                index = np.concatenate([index, np.arange(block.start, block.stop)])
         sensitivities[:, index] = columns
 
     def _step_derivatives(self, pool: ThreadPool) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
