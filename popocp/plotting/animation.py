@@ -136,7 +136,10 @@ def movie(result: Result, states: Sequence[str | int] | None = None) -> tuple[Fi
     Returns
     -------
     figure : matplotlib.figure.Figure
-        The figure, drawn at the first time ``result.t[0]``.
+        The figure at the first time ``result.t[0]``, laid out once for every frame: its constrained layout is
+        run for that frame and then switched off, since the frames differ only in their data and title. (Laid
+        out again at every frame, a 101-frame ``to_jshtml()`` of a 32 × 32 plane result took 89 s instead of
+        47 s on the development machine.)
     update : callable
         ``update(k)`` redraws the figure at the time ``result.t[k]`` and returns
         the artists it changed: per shown state its line (on an interval) or
@@ -149,7 +152,13 @@ def movie(result: Result, states: Sequence[str | int] | None = None) -> tuple[Fi
     """
     indices = shown_states(result, states)
     layout = _plane_movie if result.problem.dimension == 2 else _line_movie
-    return layout(result, indices)
+    figure, update = layout(result, indices)
+    update(0)
+    engine = figure.get_layout_engine()
+    if engine is not None:
+        engine.execute(figure)
+    figure.set_layout_engine("none")
+    return figure, update
 
 
 def _line_movie(result: Result, indices: list[int]) -> tuple[Figure, Update]:
@@ -231,7 +240,7 @@ def _plane_movie(result: Result, indices: list[int]) -> tuple[Figure, Update]:
 def save_gif(result: Result, path: Path, interval_ms: int = 80) -> Path:
     """Write the frames of :func:`movie` (every state with mass) as a GIF, atomically.
 
-    Each frame is drawn once, with the first frame's layout, and Pillow (matplotlib's
+    Each frame is drawn once, with the first frame's layout (:func:`movie`), and Pillow (matplotlib's
     own image dependency) assembles the GIF in memory before it is written.
     """
     import io
@@ -243,8 +252,6 @@ def save_gif(result: Result, path: Path, interval_ms: int = 80) -> Path:
 
     figure, update = movie(result)
     try:
-        figure.canvas.draw()
-        figure.set_layout_engine("none")  # the frames differ only in their data
         frames = []
         for index in range(len(result.t)):
             update(index)
