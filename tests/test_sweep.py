@@ -358,8 +358,14 @@ def test_a_bad_value_in_one_case_exits_2_before_anything_runs(capsys, tmp_path):
 
 
 def test_a_scheduler_that_cannot_be_reached_exits_2_and_leaves_no_running_sweep(capsys, tmp_path):
+    """Within Dask's connect timeout, which the user's Dask configuration sets (here 2 s instead of 30 s)."""
+    import dask
+
     out_dir = tmp_path / "unreached"
-    code, _, err = sweep_cli(capsys, "--vary", "epsilon=1,2", "--scheduler", "tcp://127.0.0.1:1", "-o", out_dir)
+    start = time.perf_counter()
+    with dask.config.set({"distributed.comm.timeouts.connect": "2s"}):
+        code, _, err = sweep_cli(capsys, "--vary", "epsilon=1,2", "--scheduler", "tcp://127.0.0.1:1", "-o", out_dir)
+    assert time.perf_counter() - start < 20, "the configured timeout was not used"
     assert code == 2 and "cannot reach scheduler tcp://127.0.0.1:1" in err and len(err.splitlines()) == 1, err
     assert not (out_dir / "sweep.json").exists()
 

@@ -7,7 +7,9 @@ lists of independent tasks, and an :class:`Executor` runs them:
 - ``workers=1``: one after the other in this process, without Dask;
 - ``workers=N``: on a :class:`distributed.LocalCluster` of N worker *processes* of one thread each;
 - ``scheduler="tcp://host:8786"``: on an existing Dask cluster (started by ``dask scheduler`` /
-  ``dask worker``, or by ``dask-jobqueue`` on Slurm or PBS), whose dashboard link is announced.
+  ``dask worker``, or by ``dask-jobqueue`` on Slurm or PBS), whose dashboard link is announced. A scheduler
+  that does not answer within Dask's ``distributed.comm.timeouts.connect`` (30 s by default; set it in Dask's
+  configuration, e.g. ``DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT=5s``) is an error.
 
 A local cluster serves Dask's dashboard only when asked (``dashboard=True``, ``--dashboard``), and then on this
 machine alone (``127.0.0.1``, a free port). Dask's own default listens on every network interface, and starting
@@ -262,7 +264,7 @@ class Executor:
 
         try:
             if self.scheduler is not None:
-                self._client = Client(self.scheduler, timeout="20s")
+                self._client = Client(self.scheduler)  # waits distributed.comm.timeouts.connect (30 s)
             else:
                 self._cluster = LocalCluster(
                     n_workers=self.workers,
