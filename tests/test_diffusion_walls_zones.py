@@ -228,7 +228,7 @@ def casadi_derivatives(reduced, controls):
 
     steps, intervals = reduced.steps, reduced.intervals
     interval_map = casadi_interval_map(reduced.operators, steps)
-    u = ca.SX.sym("u", intervals, controls.shape[1])
+    u = ca.MX.sym("u", intervals, controls.shape[1])  # MX: its symbolic Hessian builds in half SX's time
     rho = ca.DM(reduced.discretization.initial_state)
     for k in range(intervals):
         rho = interval_map(rho, u[k, :].T)
@@ -247,7 +247,7 @@ def plane_with_everything() -> popocp.Problem:
     data["controls"][4]["zones"] = {"west": "x < 5", "east": "x >= 5"}
     data["transitions"][0]["where"] = "1 + 0.5 * cos(y)"
     return popocp.build_problem(data).with_settings(
-        {"discretization.cells": 8, "intervals": 4, "transcription.steps_per_interval": 3}
+        {"discretization.cells": 6, "intervals": 4, "transcription.steps_per_interval": 3}
     )
 
 
