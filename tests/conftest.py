@@ -101,8 +101,13 @@ def plane_problem(**changes) -> popocp.Problem:
     return popocp.build_problem(data, "plane.yaml")
 
 
-def start_interruptible(arguments: list[str], cwd: Path | None = None) -> subprocess.Popen[str]:
+def start_interruptible(
+    arguments: list[str], cwd: Path | None = None, *, session: bool = False
+) -> subprocess.Popen[str]:
     """``popocp ARGUMENTS`` in a child process that a test will interrupt, its output on text pipes.
+
+    With ``session`` the child leads a session and process group of its own, as a terminal's foreground
+    job: ``os.killpg(child.pid, SIGINT)`` is then a Ctrl-C at that terminal, which reaches its every process.
 
     The child handles Ctrl-C as in a terminal, whatever this process inherited: a shell starts
     background jobs (``cmd &``) with SIGINT ignored, and children inherit an ignored signal, so a
@@ -119,6 +124,7 @@ def start_interruptible(arguments: list[str], cwd: Path | None = None) -> subpro
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
+            start_new_session=session,
         )
     finally:
         signal.signal(signal.SIGINT, previous)

@@ -421,7 +421,9 @@ def test_a_local_cluster_runs_its_workers_without_dask_malloc_trimming_and_profi
     assert env == {"0": None, "1": "1"}
     assert profiling == [False, False]
     fork_server = "forkserver" in __import__("multiprocessing").get_all_start_methods()
-    assert len(loaded) == 5 and loaded == [fork_server] * 5
+    from popocp.studies.executor import WORKER_PRELOAD
+
+    assert loaded == [fork_server] * (len(WORKER_PRELOAD) + 1)  # and pyplot
 
 
 def test_a_local_cluster_serves_a_dashboard_only_when_asked_and_then_on_127_0_0_1_only():
@@ -557,6 +559,57 @@ def test_ctrl_c_stops_the_sweep_with_exit_130_and_says_interrupted(tmp_path):
     assert 1 <= len(done) < 40 and all((out / r["directory"] / "summary.json").exists() for r in done)
     on_disk = {path.name for path in (out / "cases").iterdir() if (path / "summary.json").exists()}
     assert {r["id"] for r in done} <= on_disk and len(on_disk) - len(done) <= 1  # at most the case in flight
+
+
+def session_processes(session: int) -> list[str]:
+    """The command lines of the live processes of this session (Linux's /proc)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            if int(fields[3]) == session and fields[0] != "Z":
+                found.append((stat.parent / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace"))
+        except (OSError, IndexError, ValueError):  # it ended while being read
+            pass
+    return found
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the fork server and /proc are Linux's")
+@pytest.mark.parametrize("moment", ["while the cluster starts", "while the cases run"])
+def test_ctrl_c_at_the_terminal_stops_a_local_cluster_quietly_and_leaves_no_process(tmp_path, moment):
+    """The terminal's SIGINT reaches the whole foreground group: popocp, the fork server and the workers.
+
+    Before, the fork server died in its imports and each worker in its event loop, each with a traceback of
+    its KeyboardInterrupt, and an interrupt while the cluster started ended in Dask's own traceback at exit.
+    """
+    out = tmp_path / "s"
+    variation = ["--vary", "epsilon=1e-5:1e-1:40:log", "--workers", "2"]
+    proc = start_interruptible(
+        ["sweep", str(PAPER_SPEC), *SMALL, "--no-figures", *variation, "-o", str(out)], session=True
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            if moment == "while the cluster starts":
+                if any("forkserver" in command for command in session_processes(proc.pid)):
+                    break
+            else:
+                try:
+                    if any(r["status"] != "pending" for r in rows(out)):
+                        break
+                except (OSError, ValueError):
+                    pass
+            time.sleep(0.01)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, stderr = proc.communicate(timeout=60)
+        while session_processes(proc.pid) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        left = session_processes(proc.pid)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130 and "Traceback" not in stderr, stderr
+    assert stderr.splitlines()[-1] == "popocp: interrupted", stderr
+    assert not left, left
 
 
 def test_the_sweep_figure_shows_each_rows_values_and_switching_times_on_zero_to_t():

@@ -59,9 +59,13 @@ import importlib.util
 import logging
 import multiprocessing
 import os
+import signal
 import sys
+import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
+from types import FrameType
 from typing import Any, Self
 
 from popocp.errors import SpecError
@@ -89,7 +93,13 @@ LOCAL_DASHBOARD = "127.0.0.1:0"
 #: What a local cluster's fork server imports before it forks the first worker (module docstring): Dask and the
 #: solve stack with CasADi (imported lazily elsewhere); pyplot, for the figures a case draws, is added by
 #: :func:`start_fork_server` (:data:`popocp.plotting.figures.PYPLOT`).
-WORKER_PRELOAD = ("distributed", "casadi", "popocp.optimize.solve", "popocp.studies.tasks")
+WORKER_PRELOAD = (
+    "popocp.studies.interrupts",  # first: a Ctrl-C at the terminal then ends the server and its workers quietly
+    "distributed",
+    "casadi",
+    "popocp.optimize.solve",
+    "popocp.studies.tasks",
+)
 
 
 def start_fork_server() -> bool:
@@ -100,6 +110,12 @@ def start_fork_server() -> bool:
     already runs in this process (one started earlier, here or by other code) is used as it is: its workers
     import what they need at their first task, as spawned ones do.
 
+    A Ctrl-C at the terminal reaches every process of the foreground group: the server and its workers then
+    end at once and quietly (:mod:`popocp.studies.interrupts`), and this process stops the cluster. The server
+    starts with ``SIGINT`` blocked and :data:`~popocp.studies.interrupts.LOCAL_CLUSTER_VARIABLE` set; this
+    process blocks it only while it starts the server, for a few milliseconds (a Ctrl-C then is delivered when
+    it unblocks), and sets the variable only for that time.
+
     Returns
     -------
     bool
@@ -108,13 +124,47 @@ def start_fork_server() -> bool:
     """
     if not sys.platform.startswith("linux") or "forkserver" not in multiprocessing.get_all_start_methods():
         return False
-    from multiprocessing import forkserver
+    from multiprocessing import forkserver, resource_tracker
 
     from popocp.plotting.figures import PYPLOT
+    from popocp.studies.interrupts import LOCAL_CLUSTER_VARIABLE
 
     forkserver.set_forkserver_preload([*WORKER_PRELOAD, PYPLOT])
-    forkserver.ensure_running()
+    resource_tracker.ensure_running()  # first: starting its process unblocks SIGINT here, and the server starts it
+    shielded = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})  # the server inherits the mask
+    os.environ[LOCAL_CLUSTER_VARIABLE] = "1"
+    try:
+        forkserver.ensure_running()
+    finally:
+        del os.environ[LOCAL_CLUSTER_VARIABLE]
+        signal.pthread_sigmask(signal.SIG_SETMASK, shielded)
     return True
+
+
+@contextmanager
+def _interrupt_deferred() -> Iterator[list[bool]]:
+    """Hold a first Ctrl-C back until the block ends; the list it yields is then ``[True]``. A second one raises.
+
+    A local cluster interrupted while it starts could not be closed: ``LocalCluster()`` had not returned it,
+    and Dask's own clean-up at exit failed on its half-started workers with a traceback. In a thread other
+    than the main one (where Python runs no signal handlers) the block runs as it is.
+    """
+    interrupted: list[bool] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield interrupted
+        return
+
+    def hold(signum: int, frame: FrameType | None) -> None:
+        if interrupted:
+            raise KeyboardInterrupt
+        interrupted.append(True)
+        sys.stderr.write("popocp: stopping once the local cluster has started (Ctrl-C again to stop now)\n")
+
+    previous = signal.signal(signal.SIGINT, hold)
+    try:
+        yield interrupted
+    finally:
+        signal.signal(signal.SIGINT, previous if previous is not None else signal.default_int_handler)
 
 
 @dataclass(frozen=True)
@@ -266,15 +316,22 @@ class Executor:
             if self.scheduler is not None:
                 self._client = Client(self.scheduler)  # waits distributed.comm.timeouts.connect (30 s)
             else:
-                self._cluster = LocalCluster(
-                    n_workers=self.workers,
-                    threads_per_worker=1,
-                    processes=True,
-                    dashboard_address=LOCAL_DASHBOARD,  # the scheduler's HTTP server (health, metrics) in any case
-                    scheduler_kwargs={"dashboard": self.dashboard},
-                    silence_logs=logging.CRITICAL,  # not a worker's heartbeat racing the scheduler's close
-                )
-                self._client = Client(self._cluster)
+                with _interrupt_deferred() as interrupted:
+                    try:
+                        self._cluster = LocalCluster(
+                            n_workers=self.workers,
+                            threads_per_worker=1,
+                            processes=True,
+                            dashboard_address=LOCAL_DASHBOARD,  # the scheduler's HTTP server, in any case
+                            scheduler_kwargs={"dashboard": self.dashboard},
+                            silence_logs=logging.CRITICAL,  # not a worker's heartbeat racing the scheduler's close
+                        )
+                        self._client = Client(self._cluster)
+                    except Exception:
+                        if not interrupted:  # else the Ctrl-C ended the workers as they started: it is the cause
+                            raise
+                if interrupted:
+                    raise KeyboardInterrupt
         except (OSError, TimeoutError, ValueError) as error:
             self.__exit__(None, None, None)
             where = f"scheduler {self.scheduler}" if self.scheduler else f"a local cluster of {self.workers} workers"
