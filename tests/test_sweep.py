@@ -535,18 +535,21 @@ def test_killing_a_worker_mid_sweep_loses_no_finished_case(tmp_path, cluster, st
         assert row["J_fine"] == alone.J_fine
 
 
+def a_case_is_done(out: Path) -> bool:
+    """Whether the running sweep's ``sweep.json`` shows a finished case (False while it cannot be read)."""
+    try:
+        return any(r["status"] != "pending" for r in rows(out))
+    except (OSError, ValueError):
+        return False
+
+
 def test_ctrl_c_stops_the_sweep_with_exit_130_and_says_interrupted(tmp_path):
     out = tmp_path / "s"
     variation = ["--vary", "epsilon=1e-5:1e-1:40:log", "--workers", "1"]
     proc = start_interruptible(["sweep", str(PAPER_SPEC), *SMALL, "--no-figures", *variation, "-o", str(out)])
     try:
         deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            try:
-                if any(r["status"] != "pending" for r in rows(out)):
-                    break
-            except (OSError, ValueError):
-                pass
+        while time.monotonic() < deadline and not a_case_is_done(out):
             time.sleep(0.05)
         proc.send_signal(signal.SIGINT)
         _, stderr = proc.communicate(timeout=120)
@@ -589,16 +592,10 @@ def test_ctrl_c_at_the_terminal_stops_a_local_cluster_quietly_and_leaves_no_proc
     )
     try:
         deadline = time.monotonic() + 120
+        starting = moment == "while the cluster starts"
         while time.monotonic() < deadline:
-            if moment == "while the cluster starts":
-                if any("forkserver" in command for command in session_processes(proc.pid)):
-                    break
-            else:
-                try:
-                    if any(r["status"] != "pending" for r in rows(out)):
-                        break
-                except (OSError, ValueError):
-                    pass
+            if any("forkserver" in c for c in session_processes(proc.pid)) if starting else a_case_is_done(out):
+                break
             time.sleep(0.01)
         os.killpg(proc.pid, signal.SIGINT)
         _, stderr = proc.communicate(timeout=60)
