@@ -132,11 +132,15 @@ def start_fork_server() -> bool:
     forkserver.set_forkserver_preload([*WORKER_PRELOAD, PYPLOT])
     resource_tracker.ensure_running()  # first: starting its process unblocks SIGINT here, and the server starts it
     shielded = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})  # the server inherits the mask
+    outside = os.environ.get(LOCAL_CLUSTER_VARIABLE)  # set already in a cluster's worker, else None
     os.environ[LOCAL_CLUSTER_VARIABLE] = "1"
     try:
         forkserver.ensure_running()
     finally:
-        del os.environ[LOCAL_CLUSTER_VARIABLE]
+        if outside is None:
+            del os.environ[LOCAL_CLUSTER_VARIABLE]
+        else:
+            os.environ[LOCAL_CLUSTER_VARIABLE] = outside
         signal.pthread_sigmask(signal.SIG_SETMASK, shielded)
     return True
 
@@ -158,7 +162,7 @@ def _interrupt_deferred() -> Iterator[list[bool]]:
         if interrupted:
             raise KeyboardInterrupt
         interrupted.append(True)
-        sys.stderr.write("popocp: stopping once the local cluster has started (Ctrl-C again to stop now)\n")
+        sys.stderr.write("popocp: stopping as soon as the local cluster can be closed (Ctrl-C again: at once)\n")
 
     previous = signal.signal(signal.SIGINT, hold)
     try:
