@@ -7,7 +7,9 @@ benchmarks/sweep_study.py [--repeats R] [--quick]``. Writes ``benchmarks/SWEEP.m
    start: ``multistart.shifts=[]``),
    ``--workers 1`` (in this process) against ``--workers 2`` (a local Dask cluster, started and stopped inside
    the timed command), alternating in one run; the wall time is the whole ``popocp sweep`` process. The
-   numbers of both runs must be identical.
+   numbers of both runs must be identical. After each pair, two ``--workers 1`` sweeps of four cases each run
+   at once (no Dask): the median of ``--workers 1`` over theirs is the *ceiling*, what two independent
+   processes reach on this machine in the same run.
 2. **Overhead**: a 64-case ε sweep of a tiny spec (the paper's with 16 cells and 10 intervals, with one start and
    with its own three): the whole command's wall time against the sum of the cases' solve times (``wall_time_s``
    of each case), without (and with ``--figures``, also with) the per-case figures, in this process, and on two
@@ -36,6 +38,9 @@ POPOCP = [sys.executable, "-m", "popocp.cli"]
 ONE_START = ["--set", "multistart.shifts=[]"]
 TINY_GRID = ["--set", "discretization.cells=16", "--set", "intervals=10"]
 TINY = [*TINY_GRID, *ONE_START]
+#: The speed-up sweep's ε values, 1e-8:1e-1:8:log, as two halves of four (:func:`halves_at_once`).
+EPSILONS = "epsilon=1e-8:1e-1:8:log"
+HALVES = ("epsilon=1e-8:1e-5:4:log", "epsilon=1e-4:1e-1:4:log")
 
 sys.path.insert(0, str(HERE))
 from run import commit, machine  # noqa: E402
@@ -51,6 +56,25 @@ def sweep(arguments: list[str], directory: Path) -> tuple[float, dict]:
     )
     wall = time.perf_counter() - clock
     return wall, json.loads((directory / "sweep.json").read_text())
+
+
+def halves_at_once(settings: list[str], directory: Path) -> float:
+    """The wall time of two ``popocp sweep --workers 1`` processes run at once, of four of the eight cases each.
+
+    No Dask: what two independent processes reach on this machine at this moment, the ceiling of any
+    two-worker run of the same cases.
+    """
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
+    clock = time.perf_counter()
+    runs = []
+    for half, values in enumerate(HALVES):
+        shutil.rmtree(directory / str(half), ignore_errors=True)
+        command = [*POPOCP, "sweep", str(SPEC), *settings, "--vary", values, "--workers", "1"]
+        runs.append(subprocess.Popen([*command, "-o", str(directory / str(half))], env=env, stdout=subprocess.DEVNULL))
+    for run in runs:
+        if run.wait() != 0:
+            raise subprocess.CalledProcessError(run.returncode, run.args)
+    return time.perf_counter() - clock
 
 
 def numbers(summary: dict) -> list[tuple]:
@@ -72,25 +96,29 @@ def main() -> None:
         for label, spec_settings in (("the spec as it is (3 starts)", []), ("one start", ONE_START)):
             settings = TINY if args.quick else spec_settings
             speed: dict[int, list[float]] = {1: [], 2: []}
+            halves: list[float] = []
             found = {}
             for _ in range(repeats):
                 for workers in (1, 2):
                     wall, summary = sweep(
-                        [*settings, "--vary", "epsilon=1e-8:1e-1:8:log", "--workers", str(workers)],
-                        scratch / f"speed{workers}",
+                        [*settings, "--vary", EPSILONS, "--workers", str(workers)], scratch / f"speed{workers}"
                     )
                     speed[workers].append(wall)
                     found.setdefault(workers, numbers(summary))
                     assert numbers(summary) == found[workers], "a repeat changed the numbers"
+                halves.append(halves_at_once(settings, scratch / "halves"))
             serial, parallel = statistics.median(speed[1]), statistics.median(speed[2])
             out["speedup"].append(
                 {
                     "run": label,
                     "walls_workers1_s": speed[1],
                     "walls_workers2_s": speed[2],
+                    "walls_halves_at_once_s": halves,
                     "median_workers1_s": serial,
                     "median_workers2_s": parallel,
+                    "median_halves_at_once_s": statistics.median(halves),
                     "speedup": serial / parallel,
+                    "ceiling": serial / statistics.median(halves),
                     "identical": found[1] == found[2],
                 }
             )
@@ -150,12 +178,22 @@ def main() -> None:
         "## Parallel speed-up: 8-case ε sweep of the paper's problem (1e-8 … 1e-1)"
         + (" — QUICK: tiny cases" if args.quick else ""),
         "",
-        "| paper's spec | --workers 1 [s] | --workers 2 [s] | speed-up | target | numbers identical |",
-        "|---|---:|---:|---:|---:|---|",
+        (
+            "| paper's spec | --workers 1 [s] | --workers 2 [s] | speed-up | target | numbers identical "
+            "| two halves at once [s] | ceiling |"
+        ),
+        "|---|---:|---:|---:|---:|---|---:|---:|",
         *(
             f"| {s['run']} | {s['median_workers1_s']:.1f} | {s['median_workers2_s']:.1f} "
-            f"| **{s['speedup']:.2f}×** | ≥ 1.7× | {'yes' if s['identical'] else 'NO'} |"
+            f"| **{s['speedup']:.2f}×** | ≥ 1.7× | {'yes' if s['identical'] else 'NO'} "
+            f"| {s['median_halves_at_once_s']:.1f} | {s['ceiling']:.2f}× |"
             for s in out["speedup"]
+        ),
+        "",
+        (
+            "*Two halves at once*: two `popocp sweep --workers 1` processes started together, of four of the eight "
+            "cases each (no Dask), run after each pair; *ceiling* = the --workers 1 median over theirs: what two "
+            "independent processes reached on this machine in the same run."
         ),
         "",
         "## Overhead: 64-case ε sweep of a tiny spec (the paper's, with 16 cells and 10 intervals)",

@@ -474,6 +474,8 @@ def t_sweep(_: dict) -> list[str]:
                 "--workers 2 [s]",
                 "speed-up",
                 "numbers identical",
+                "two halves at once [s]",
+                "ceiling",
             ],
             [
                 [
@@ -482,6 +484,8 @@ def t_sweep(_: dict) -> list[str]:
                     sec(s["median_workers2_s"]),
                     f"{s['speedup']:.2f}×",
                     "yes" if s["identical"] else "no",
+                    sec(s["median_halves_at_once_s"]) if "ceiling" in s else "–",
+                    f"{s['ceiling']:.2f}×" if "ceiling" in s else "–",
                 ]
                 for s in speedups
             ],
