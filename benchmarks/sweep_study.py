@@ -7,9 +7,9 @@ benchmarks/sweep_study.py [--repeats R] [--quick]``. Writes ``benchmarks/SWEEP.m
    start: ``multistart.shifts=[]``),
    ``--workers 1`` (in this process) against ``--workers 2`` (a local Dask cluster, started and stopped inside
    the timed command), alternating in one run; the wall time is the whole ``popocp sweep`` process. The
-   numbers of both runs must be identical. After each pair, two ``--workers 1`` sweeps of four cases each run
-   at once (no Dask): the median of ``--workers 1`` over theirs is the *ceiling*, what two independent
-   processes reach on this machine in the same run.
+   numbers of both runs must be identical. After each pair, two ``--workers 1`` sweeps of alternate cases run
+   at once (no Dask): the median of ``--workers 1`` over theirs is what two independent processes reach on
+   this machine in the same run with the cases split in advance.
 2. **Overhead**: a 64-case ε sweep of a tiny spec (the paper's with 16 cells and 10 intervals, with one start and
    with its own three): the whole command's wall time against the sum of the cases' solve times (``wall_time_s``
    of each case), without (and with ``--figures``, also with) the per-case figures, in this process, and on two
@@ -38,9 +38,10 @@ POPOCP = [sys.executable, "-m", "popocp.cli"]
 ONE_START = ["--set", "multistart.shifts=[]"]
 TINY_GRID = ["--set", "discretization.cells=16", "--set", "intervals=10"]
 TINY = [*TINY_GRID, *ONE_START]
-#: The speed-up sweep's ε values, 1e-8:1e-1:8:log, as two halves of four (:func:`halves_at_once`).
+#: The speed-up sweep's ε values, 1e-8:1e-1:8:log, and the same as two halves of alternate cases
+#: (:func:`halves_at_once`): the cases grow longer with ε, so each half has as many short as long ones.
 EPSILONS = "epsilon=1e-8:1e-1:8:log"
-HALVES = ("epsilon=1e-8:1e-5:4:log", "epsilon=1e-4:1e-1:4:log")
+HALVES = ("epsilon=1e-8,1e-6,1e-4,1e-2", "epsilon=1e-7,1e-5,1e-3,1e-1")
 
 sys.path.insert(0, str(HERE))
 from run import commit, machine  # noqa: E402
@@ -59,10 +60,10 @@ def sweep(arguments: list[str], directory: Path) -> tuple[float, dict]:
 
 
 def halves_at_once(settings: list[str], directory: Path) -> float:
-    """The wall time of two ``popocp sweep --workers 1`` processes run at once, of four of the eight cases each.
+    """The wall time of two ``popocp sweep --workers 1`` processes run at once, of alternate cases (:data:`HALVES`).
 
-    No Dask: what two independent processes reach on this machine at this moment, the ceiling of any
-    two-worker run of the same cases.
+    No Dask: what two independent processes reach on this machine at this moment with the cases split in advance
+    (a cluster hands out cases as workers free up, and splits a case's starts).
     """
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
     clock = time.perf_counter()
@@ -118,7 +119,7 @@ def main() -> None:
                     "median_workers2_s": parallel,
                     "median_halves_at_once_s": statistics.median(halves),
                     "speedup": serial / parallel,
-                    "ceiling": serial / statistics.median(halves),
+                    "split_speedup": serial / statistics.median(halves),
                     "identical": found[1] == found[2],
                 }
             )
@@ -180,20 +181,21 @@ def main() -> None:
         "",
         (
             "| paper's spec | --workers 1 [s] | --workers 2 [s] | speed-up | target | numbers identical "
-            "| two halves at once [s] | ceiling |"
+            "| two halves at once [s] | their speed-up |"
         ),
         "|---|---:|---:|---:|---:|---|---:|---:|",
         *(
             f"| {s['run']} | {s['median_workers1_s']:.1f} | {s['median_workers2_s']:.1f} "
             f"| **{s['speedup']:.2f}×** | ≥ 1.7× | {'yes' if s['identical'] else 'NO'} "
-            f"| {s['median_halves_at_once_s']:.1f} | {s['ceiling']:.2f}× |"
+            f"| {s['median_halves_at_once_s']:.1f} | {s['split_speedup']:.2f}× |"
             for s in out["speedup"]
         ),
         "",
         (
-            "*Two halves at once*: two `popocp sweep --workers 1` processes started together, of four of the eight "
-            "cases each (no Dask), run after each pair; *ceiling* = the --workers 1 median over theirs: what two "
-            "independent processes reached on this machine in the same run."
+            "*Two halves at once*: two `popocp sweep --workers 1` processes started together after each pair, of "
+            "alternate cases (1e-8, 1e-6, 1e-4, 1e-2 and 1e-7, 1e-5, 1e-3, 1e-1), without Dask; *their speed-up* = "
+            "the --workers 1 median over theirs: what two independent processes reached on this machine in the same "
+            "run with the cases split in advance."
         ),
         "",
         "## Overhead: 64-case ε sweep of a tiny spec (the paper's, with 16 cells and 10 intervals)",

@@ -475,7 +475,7 @@ def t_sweep(_: dict) -> list[str]:
                 "speed-up",
                 "numbers identical",
                 "two halves at once [s]",
-                "ceiling",
+                "their speed-up",
             ],
             [
                 [
@@ -484,8 +484,8 @@ def t_sweep(_: dict) -> list[str]:
                     sec(s["median_workers2_s"]),
                     f"{s['speedup']:.2f}×",
                     "yes" if s["identical"] else "no",
-                    sec(s["median_halves_at_once_s"]) if "ceiling" in s else "–",
-                    f"{s['ceiling']:.2f}×" if "ceiling" in s else "–",
+                    sec(s["median_halves_at_once_s"]) if "split_speedup" in s else "–",
+                    f"{s['split_speedup']:.2f}×" if "split_speedup" in s else "–",
                 ]
                 for s in speedups
             ],
