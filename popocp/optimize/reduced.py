@@ -525,8 +525,11 @@ def _symmetric(matrix: np.ndarray) -> np.ndarray:
     return symmetric
 
 
-#: Numbers a batch of intervals may hold in one array (:func:`_batches`): 2^16, 512 KiB, about a core's L2 cache.
-BATCH_NUMBERS = 2**16
+#: Numbers a batch of intervals may hold (:func:`_batches`, counted by :func:`_batch_numbers`): 2^18, 2 MiB. On the
+#: paper's problem the step derivatives of a Hessian took 22 ms in batches of 22 intervals, against 30 ms in batches of
+#: 5 (2^16) and 31 ms in one of 91 (2^20): fewer numpy calls, while what one stage works on stays in a core's cache.
+#: The numbers do not depend on the batches beyond round-off; on the paper's problem the solve's bits were the same.
+BATCH_NUMBERS = 2**18
 
 
 def _batch_numbers(size: int, steps: int, n_controls: int) -> tuple[int, int]:
