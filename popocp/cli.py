@@ -21,6 +21,7 @@ from pathlib import Path
 from popocp._version import __version__
 from popocp.errors import SpecError, quote
 from popocp.optimize.registry import METHODS
+from popocp.spec.validation import section_defaults
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -113,10 +114,17 @@ def _parser() -> argparse.ArgumentParser:
         "under disturbances, on common random numbers",
     )
     common(loop)
-    loop.add_argument("--robots", type=int, help="robots per replica (default: the spec's closed_loop, else 100000)")
-    loop.add_argument("--replicas", type=int, help="replicas (default 4)")
-    loop.add_argument("--seed", type=int, help="seed of every random stream (default 0)")
-    loop.add_argument("--replan-every", type=int, metavar="M", help="re-plan every M control intervals (default 5)")
+    defaults = section_defaults("popocp.spec", "closed_loop")
+
+    def default(key: str) -> str:
+        return f"(default: the spec's closed_loop.{key}, else {defaults[key]})"
+
+    loop.add_argument("--robots", type=int, help=f"robots per replica {default('robots')}")
+    loop.add_argument("--replicas", type=int, help=f"replicas {default('replicas')}")
+    loop.add_argument("--seed", type=int, help=f"seed of every random stream {default('seed')}")
+    loop.add_argument(
+        "--replan-every", type=int, metavar="M", help=f"re-plan every M control intervals {default('replan_every')}"
+    )
     loop.add_argument(
         "--disturb",
         action="append",
@@ -125,12 +133,12 @@ def _parser() -> argparse.ArgumentParser:
         help="speed_factor[.STATE], speed_spread, rate_factor, command_loss, failure_rate, "
         "observed_fraction, initial_shift (repeatable)",
     )
-    loop.add_argument("--observe", choices=["full", "positions"], help="what the observer sees (default full)")
+    loop.add_argument("--observe", choices=["full", "positions"], help=f"what the observer sees {default('observe')}")
     loop.add_argument(
         "--estimate",
         action="store_true",
         default=None,
-        help="also re-plan on speeds fitted to the observed displacements",
+        help="also re-plan on speeds fitted to the observed displacements (default: the spec's closed_loop.estimate)",
     )
     loop.add_argument("--method", choices=list(METHODS), default="direct", help="how the first plan is found")
     loop.add_argument(

@@ -227,3 +227,25 @@ def test_cli_writes_the_study(tmp_path, capsys):
     header = (tmp_path / "out" / "controls_closed_loop.csv").read_text().splitlines()[0]
     assert header == "t_start,t_end,u1,u2,u3"
     assert (tmp_path / "out" / "closed_loop.png").read_bytes().startswith(b"\x89PNG")
+
+
+def test_the_spec_section_sets_the_settings_and_the_arguments_override_it(small, capsys):
+    """``closed_loop:`` in the spec replaces the schema's defaults; a keyword replaces both; ``--help`` names them."""
+    from popocp.spec.validation import section_defaults
+
+    problem, plan = small
+    defaults = section_defaults("popocp.spec", "closed_loop")
+    assert defaults == {
+        "robots": 100_000, "replicas": 4, "seed": 0, "replan_every": 5, "observe": "full", "estimate": False
+    }  # fmt: skip
+    section = {"robots": 500, "replicas": 2, "seed": 3, "replan_every": 4}
+    spec = popocp.build_problem({**problem.data, "closed_loop": section}, problem.source)
+    study = popocp.closed_loop(spec, plan=plan)
+    assert (study.robots, study.replicas, study.seed, study.replan_every, study.observe) == (500, 2, 3, 4, "full")
+    again = popocp.closed_loop(spec, plan=plan, replicas=1, seed=4)
+    assert (again.robots, again.replicas, again.seed, again.replan_every) == (500, 1, 4, 4)
+    with pytest.raises(SystemExit):
+        main(["closed-loop", "--help"])
+    shown = " ".join(capsys.readouterr().out.split())
+    for key in ("robots", "replicas", "seed", "replan_every", "observe"):
+        assert f"(default: the spec's closed_loop.{key}, else {defaults[key]})" in shown

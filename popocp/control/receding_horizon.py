@@ -58,6 +58,7 @@ from popocp.optimize.result import SNAPSHOT_FRACTIONS, Result
 from popocp.optimize.solve import evaluate, solve
 from popocp.spec.limits import MAX_ROBOT_REPLICAS, MAX_ROBOTS
 from popocp.spec.problem import Problem
+from popocp.spec.validation import section_defaults
 from popocp.studies.executor import Executor, TaskError, check_workers
 
 if TYPE_CHECKING:
@@ -306,20 +307,23 @@ def closed_loop(
     problem
         The model the operator plans on.
     robots, replicas, seed
-        Robots per replica, replicas, and the seed every random stream is spawned from
-        (defaults: the spec's ``closed_loop`` section, else 100 000, 4 and 0).
+        Robots per replica, replicas, and the seed every random stream is spawned from.
     replan_every
-        M: re-plan after every M control intervals (at t = M ΔT, 2M ΔT, …); default 5.
+        M: re-plan after every M control intervals (at t = M ΔT, 2M ΔT, …).
     disturbances
         How the robots differ from the model: a :class:`~popocp.control.disturbances.Disturbances`, or
         ``KEY=VALUE`` strings or a mapping (:func:`~popocp.control.disturbances.parse_disturbances`), applied
         over the spec's ``closed_loop.disturbances``; default none.
     observe
-        ``"full"`` (default): the observer sees every (observed) robot's position and state; ``"positions"``:
-        only positions, twice, and infers the states from the displacements.
+        ``"full"``: the observer sees every (observed) robot's position and state; ``"positions"``: only
+        positions, twice, and infers the states from the displacements.
     estimate
         Also run ``closed_loop_estimated``, which fits a speed factor per state from the observed
         displacements and re-plans on a model with those speeds.
+
+        Each of these six that is None is taken from the spec's ``closed_loop`` section, else from the
+        schema's defaults: 100 000 robots, 4 replicas, seed 0, ``replan_every`` 5, ``observe="full"``,
+        no ``estimate``.
     method
         How the first plan is found (:func:`popocp.solve`); the re-plans use the paper's projected NCG.
     plan
@@ -360,13 +364,13 @@ def closed_loop(
     >>> study.runs["closed_loop"].J                                                       # doctest: +SKIP
     """
     clock = time.perf_counter()
-    spec = problem.closed_loop
-    robots = spec.get("robots", 100_000) if robots is None else robots
-    replicas = spec.get("replicas", 4) if replicas is None else replicas
-    seed = spec.get("seed", 0) if seed is None else seed
-    replan_every = spec.get("replan_every", 5) if replan_every is None else replan_every
-    observe = spec.get("observe", "full") if observe is None else observe
-    estimate = spec.get("estimate", False) if estimate is None else estimate
+    spec = {**section_defaults("popocp.spec", "closed_loop"), **problem.closed_loop}
+    robots = spec["robots"] if robots is None else robots
+    replicas = spec["replicas"] if replicas is None else replicas
+    seed = spec["seed"] if seed is None else seed
+    replan_every = spec["replan_every"] if replan_every is None else replan_every
+    observe = spec["observe"] if observe is None else observe
+    estimate = spec["estimate"] if estimate is None else estimate
     if not isinstance(disturbances, Disturbances):
         pairs = [f"{k}={v}" for k, v in _flat(spec.get("disturbances", {}))]
         pairs += (

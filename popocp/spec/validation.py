@@ -49,6 +49,12 @@ def package_schema(package: str) -> dict[str, Any]:
     return schema
 
 
+def section_defaults(package: str, section: str) -> dict[str, Any]:
+    """The ``default`` of every property of the top-level ``section`` of ``package``'s schema that has one."""
+    properties = package_schema(package)["properties"][section]["properties"]
+    return {key: value["default"] for key, value in properties.items() if "default" in value}
+
+
 def failure(source: str, lines: Mapping[Path_, int] | None) -> Fail:
     """``fail(path, message)``: a :class:`SpecError` at the line of ``path`` (or of its nearest parent)."""
     lines = lines or {}
