@@ -65,7 +65,7 @@ discretization:
   fine_factor: 2  # J_fine on 128 × 128
 transcription:
   method: reduced
-  presolve: ncg-warm  # Ipopt polishes the NCG optimum (9 iterations on 16 × 16) instead of restarting (139)
+  presolve: ncg-warm  # Ipopt polishes the NCG optimum (5 iterations on 16 × 16) instead of restarting (139)
 solver:
   ncg:
     ftol: 1.0e-9  # J^ε to about 8 digits; the default 1e-12 adds ~30 iterations that change J by < 1e-7
