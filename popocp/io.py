@@ -253,11 +253,15 @@ def write_npz(path: Path, **arrays: np.ndarray) -> None:
 _CSV_HEADER = re.compile(r"\s*[A-Za-z_][A-Za-z0-9_@]*\s*(,\s*[A-Za-z_][A-Za-z0-9_@]*\s*)*")
 
 
+#: The first two columns of a controls CSV (:func:`write_controls_csv`); no control may take their names.
+CSV_TIME_COLUMNS = ("t_start", "t_end")
+
+
 def write_controls_csv(path: Path, names: tuple[str, ...], horizon: float, controls: np.ndarray) -> None:
     """Write ``t_start,t_end,<names>``, one row per control interval."""
     intervals = controls.shape[0]
     edges = np.linspace(0.0, horizon, intervals + 1)
-    rows = [",".join(("t_start", "t_end", *names))]
+    rows = [",".join((*CSV_TIME_COLUMNS, *names))]
     for k in range(intervals):
         rows.append(",".join([f"{edges[k]:.12g}", f"{edges[k + 1]:.12g}", *(f"{v:.17g}" for v in controls[k])]))
     write_atomic(path, "\n".join(rows) + "\n")
@@ -289,12 +293,12 @@ def read_controls_csv(
     if not lines:
         raise SpecError("controls file is empty", source=source)
     header = [h.strip() for h in lines[0].split(",")]
-    if header[:2] != ["t_start", "t_end"] or sorted(header[2:]) != sorted(names):
+    if tuple(header[:2]) != CSV_TIME_COLUMNS or sorted(header[2:]) != sorted(names):
         wanted = shorten(f"t_start,t_end,{','.join(names)}")
         if _CSV_HEADER.fullmatch(lines[0]) and len(lines[0]) <= QUOTE_LENGTH:
             raise SpecError(f"header must be {wanted} (got {','.join(header)})", source=source, line=1)
         raise SpecError(f"the first line is not a controls header (it must be {wanted})", source=source, line=1)
-    columns = [header.index(name) for name in names]
+    columns = [2 + header[2:].index(name) for name in names]
     if len(lines) - 1 != intervals:
         raise SpecError(f"has {len(lines) - 1} rows, the problem has {intervals} intervals", source=source)
     edges = np.linspace(0.0, horizon, intervals + 1)

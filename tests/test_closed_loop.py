@@ -162,6 +162,8 @@ def test_disturbance_parsing_and_its_errors():
         (["speed_factor=.nan"], "outside"),
         (["speed_factor=.inf"], "outside"),
         (["rate_factor=abc"], "must be a number"),
+        (["rate_factor=1e-300"], "outside"),  # the true model divides ε by its square
+        (["speed_factor=0.01"], "outside"),
         (["initial_shift=[1, 2]"], "one shift per axis"),
     ):
         with pytest.raises(SpecError, match=message):
@@ -178,6 +180,7 @@ def test_disturbance_parsing_and_its_errors():
         (["--replicas", "0"], "replicas"),
         (["--seed", "-1"], "seed"),
         (["--robots", "10000000", "--replicas", "11"], "robots × replicas"),
+        (["--disturb", "rate_factor=1e-160"], "rate_factor: 1e-160 is outside [0.1, 10]"),
     ],
 )
 def test_bad_input_exits_2(tmp_path, capsys, arguments, message):
@@ -185,6 +188,39 @@ def test_bad_input_exits_2(tmp_path, capsys, arguments, message):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("popocp: error: ") and message in err[0]
     assert not (tmp_path / "x").exists()
+
+
+def test_a_stationary_design_has_no_closed_loop(tmp_path, capsys):
+    spec = PAPER_SPEC.parent / "stationary_coverage.yaml"
+    assert main(["closed-loop", str(spec), "--replan-every", "1", "-o", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "horizon: a stationary design has no horizon to re-plan over" in err[0]
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize(
+    "keywords, message",
+    [
+        ({"robots": "100"}, "robots: must be a whole number"),
+        ({"replicas": 2.5}, "replicas: must be a whole number"),
+        ({"seed": 1.5}, "seed: must be a whole number"),
+        ({"replan_every": True}, "replan_every: must be a whole number"),
+        ({"estimate": "no"}, "estimate: must be true or false"),
+    ],
+)
+def test_wrong_types_of_the_settings_are_refused(small, keywords, message):
+    problem, plan = small
+    with pytest.raises(SpecError, match=message):
+        popocp.closed_loop(problem, plan=plan, **keywords)
+
+
+def test_whole_floats_in_the_spec_section_are_counts(small):
+    """The schema takes 100.0 as an integer; the section's counts then act as 100."""
+    problem, plan = small
+    spec = popocp.build_problem({**problem.data, "closed_loop": {"robots": 300.0, "replicas": 1.0, "seed": 2.0}})
+    study = popocp.closed_loop(spec, plan=plan)
+    assert (study.robots, study.replicas, study.seed) == (300, 1, 2)
+    assert all(isinstance(v, int) for v in (study.robots, study.replicas, study.seed))
 
 
 def test_positions_refused_where_states_move_alike(tmp_path):

@@ -213,6 +213,10 @@ BAD = {
         lambda d: d.update(objective={"terminal": {"target": {"density": 1, "states": ["parked"]}}}),
         "unknown state 'parked'",
     ),
+    "a state twice in a target": (
+        lambda d: d.update(objective={"running": {"target": {"density": 1, "states": ["stop", "stop"]}}}),
+        "objective.running.target.states[1]: state 'stop' is listed twice",
+    ),
     "unknown state in weight": (
         lambda d: d.update(objective={"running": {"weight": {"parked": 1}}}),
         "unknown state 'parked'",

@@ -390,6 +390,14 @@ def test_domain_upper_not_above_lower(tmp_path, ends):
     assert "must exceed lower end" in error.reason
 
 
+@pytest.mark.parametrize("name", ["t_start", "t_end"])
+def test_a_control_cannot_take_the_name_of_a_time_column_of_controls_csv(tmp_path, name):
+    """controls.csv begins with t_start,t_end; a control of that name would be read as the times."""
+    path = mutated(tmp_path, lambda d: d["controls"][0].update(name=name))
+    error = load_error(path)
+    assert error.path == "controls[0].name" and "time column of controls.csv" in error.reason
+
+
 def test_duplicate_state_names(tmp_path):
     path = mutated(tmp_path, lambda d: d["states"][1].update(name="left"))
     error = load_error(path)

@@ -52,6 +52,10 @@ MIN_SPEED_MULTIPLIER = 0.05
 #: of the robots and of the true model grows with it).
 MAX_FACTOR = 10.0
 
+#: Smallest ``speed_factor`` and ``rate_factor``: 1 / :data:`MAX_FACTOR` (the true model of a rate factor r
+#: divides ε by r², which overflows for a tiny r).
+MIN_FACTOR = 1 / MAX_FACTOR
+
 #: Largest ``failure_rate`` per robot and hour.
 MAX_FAILURE_RATE = 1000.0
 
@@ -127,9 +131,9 @@ class Disturbances:
 
 #: The keys of ``--disturb`` and of the spec's ``closed_loop.disturbances``, with what each allows.
 KEYS: dict[str, str] = {
-    "speed_factor": f"a number in (0, {MAX_FACTOR:g}], or speed_factor.<state>",
+    "speed_factor": f"a number in [{MIN_FACTOR:g}, {MAX_FACTOR:g}], or speed_factor.<state>",
     "speed_spread": "a number in [0, 1]",
-    "rate_factor": f"a number in (0, {MAX_FACTOR:g}]",
+    "rate_factor": f"a number in [{MIN_FACTOR:g}, {MAX_FACTOR:g}]",
     "command_loss": "a probability in [0, 1)",
     "failure_rate": f"a number in [0, {MAX_FAILURE_RATE:g}] per robot and hour",
     "observed_fraction": "a fraction in (0, 1]",
@@ -158,12 +162,14 @@ def parse_disturbances(
             if isinstance(value, Mapping):  # the spec's form {left: 0.8}
                 for sub, number in value.items():
                     factors[_state(problem, sub, source, key)] = _number(
-                        number, 0.0, MAX_FACTOR, False, True, source, f"{key}.{sub}"
+                        number, MIN_FACTOR, MAX_FACTOR, True, True, source, f"{key}.{sub}"
                     )
             elif state:
-                factors[_state(problem, state, source, key)] = _number(value, 0.0, MAX_FACTOR, False, True, source, key)
+                factors[_state(problem, state, source, key)] = _number(
+                    value, MIN_FACTOR, MAX_FACTOR, True, True, source, key
+                )
             else:
-                factors = [_number(value, 0.0, MAX_FACTOR, False, True, source, key)] * len(problem.states)
+                factors = [_number(value, MIN_FACTOR, MAX_FACTOR, True, True, source, key)] * len(problem.states)
         elif name == "initial_shift":
             shifts = value if isinstance(value, list) else [value] * problem.dimension
             if len(shifts) != problem.dimension:
@@ -177,7 +183,7 @@ def parse_disturbances(
         else:
             low, high, low_closed, high_closed = {
                 "speed_spread": (0.0, 1.0, True, True),
-                "rate_factor": (0.0, MAX_FACTOR, False, True),
+                "rate_factor": (MIN_FACTOR, MAX_FACTOR, True, True),
                 "command_loss": (0.0, 1.0, True, False),
                 "failure_rate": (0.0, MAX_FAILURE_RATE, True, True),
                 "observed_fraction": (0.0, 1.0, False, True),

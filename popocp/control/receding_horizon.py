@@ -37,6 +37,7 @@ they ran.
 from __future__ import annotations
 
 import math
+import numbers
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -364,7 +365,10 @@ def closed_loop(
     >>> study.runs["closed_loop"].J                                                       # doctest: +SKIP
     """
     clock = time.perf_counter()
-    spec = {**section_defaults("popocp.spec", "closed_loop"), **problem.closed_loop}
+    spec = {  # the schema takes 100.0 for an integer, as the spec's other counts do: a whole number
+        key: int(value) if isinstance(value, float) and value.is_integer() else value
+        for key, value in {**section_defaults("popocp.spec", "closed_loop"), **problem.closed_loop}.items()
+    }
     robots = spec["robots"] if robots is None else robots
     replicas = spec["replicas"] if replicas is None else replicas
     seed = spec["seed"] if seed is None else seed
@@ -724,13 +728,23 @@ def _replan(
 def check_settings(
     problem: Problem, robots: int, replicas: int, replan_every: int, seed: int, observe: str, estimate: bool
 ) -> None:
-    """Refuse settings of :func:`closed_loop` before anything runs.
+    """Refuse settings of :func:`closed_loop` before anything runs (and a stationary design, which has no horizon).
 
     Raises
     ------
     SpecError
         One line naming the setting and what is allowed.
     """
+    if problem.stationary:
+        raise problem.error(
+            ("horizon",),
+            "a stationary design has no horizon to re-plan over; give a finite horizon for a closed loop",
+        )
+    for name, value in (("robots", robots), ("replicas", replicas), ("replan_every", replan_every), ("seed", seed)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+            raise SpecError(f"must be a whole number (got {value!r})", source="closed loop", path=name)
+    if not isinstance(estimate, bool):
+        raise SpecError(f"must be true or false (got {estimate!r})", source="closed loop", path="estimate")
     checks = [
         ("robots", 1 <= robots <= MAX_ROBOTS, f"from 1 to {MAX_ROBOTS:,}", robots),
         ("replicas", 1 <= replicas <= MAX_REPLICAS, f"from 1 to {MAX_REPLICAS:,}", replicas),

@@ -44,7 +44,7 @@ import numpy as np
 from popocp.discretize.grid import Grid, PlaneGrid
 from popocp.discretize.schemes import SCHEMES
 from popocp.errors import SpecError, quote
-from popocp.io import read_controls_csv
+from popocp.io import CSV_TIME_COLUMNS, read_controls_csv
 from popocp.model import BOUNDARIES, Field, PopulationModel, Profile, Transition
 from popocp.optimize.objective import (
     ControlCostL1,
@@ -642,6 +642,11 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[Path_, int] 
 
     names = [item["name"] for item in merged["controls"]]
     _unique_names(names, "controls", fail)
+    for i, name in enumerate(names):
+        if name in CSV_TIME_COLUMNS:
+            raise fail(
+                ("controls", i, "name"), f"{name!r} is the name of a time column of controls.csv; choose another"
+            )
     clash = set(state_index) & set(names)
     if clash:
         raise fail(("controls",), f"names used for both a state and a control: {', '.join(sorted(clash))}")
@@ -777,6 +782,8 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[Path_, int] 
         for j, name in enumerate(item.get("states", list(state_index))):
             if name not in state_index:
                 raise fail((*path, "states", j), f"unknown state {quote(name)} (states: {', '.join(state_index)})")
+            if state_index[name] in indices:
+                raise fail((*path, "states", j), f"state {quote(name)} is listed twice")
             indices.append(state_index[name])
         return kind(_field(density, dimension), tuple(indices), float(item.get("scale", 1.0)))
 
