@@ -285,3 +285,24 @@ def test_the_spec_section_sets_the_settings_and_the_arguments_override_it(small,
     shown = " ".join(capsys.readouterr().out.split())
     for key in ("robots", "replicas", "seed", "replan_every", "observe"):
         assert f"(default: the spec's closed_loop.{key}, else {defaults[key]})" in shown
+
+
+def test_displacements_across_the_seam_of_a_periodic_axis_are_short(tmp_path):
+    """A robot at 3.05 that moves 0.1 on the ring [1.9, 3.1] is seen at 1.95: it moved +0.1, not −1.1."""
+    from popocp.control.receding_horizon import shortest_displacements
+
+    problem = popocp.load(PAPER_SPEC, ["domain.x=[1.9, 3.1]", "domain.boundary=periodic"])
+    moved = shortest_displacements(problem, np.array([[1.95 - 3.05], [3.05 - 1.95], [0.3], [-0.3]]))
+    np.testing.assert_allclose(moved[:, 0], [0.1, -0.1, 0.3, -0.3], atol=1e-12)
+    outflow = popocp.load(PAPER_SPEC)
+    np.testing.assert_array_equal(shortest_displacements(outflow, np.array([[-1.1]]))[:, 0], [-1.1])
+
+
+def test_speeds_fitted_on_a_ring_are_the_true_ones():
+    """Positions only, on a periodic axis where many robots cross the seam between the two looks: the fitted
+    speed factors of the moving states are 1 (the model is right), within the robots' noise."""
+    settings = ["discretization.cells=32", "intervals=10", "multistart.shifts=[]", "domain.x=[1.9, 3.1]"]
+    problem = popocp.load(PAPER_SPEC, [*settings, "domain.boundary=periodic"])
+    study = popocp.closed_loop(problem, robots=2000, replicas=1, estimate=True, observe="positions", replan_every=2)
+    fitted = study.summary()["closed_loop_estimated"]["speed_scale_replica_0"]
+    assert fitted["left"] == pytest.approx(1.0, abs=0.05) and fitted["right"] == pytest.approx(1.0, abs=0.05)

@@ -661,7 +661,9 @@ def _run(
             seen = alive & (rng["observe"].random(robots) < disturbances.observed_fraction)
             states = state[seen]
             if looks:
-                displacement = np.stack([c[seen] for c in coordinates], axis=1) - before[seen]
+                displacement = shortest_displacements(
+                    problem, np.stack([c[seen] for c in coordinates], axis=1) - before[seen]
+                )
                 if observe == "positions":
                     states = infer_states(problem, displacement, delta)
                 if policy == "closed_loop_estimated":
@@ -723,6 +725,16 @@ def _replan(
         disc, remaining, remaining * problem.interval, objective, steps, initial=density, speed_scale=scale
     )
     return projected_ncg(reduced, warm, NCGOptions(**problem.solver.ncg)).controls
+
+
+def shortest_displacements(problem: Problem, displacements: np.ndarray) -> np.ndarray:
+    """``(robots, D)`` displacements between the observer's two looks, each periodic axis's taken the short way
+    round its ring (a robot that crossed the seam moved a little, not nearly the whole length back)."""
+    for axis, (kind, (low, high)) in enumerate(zip(problem.boundaries, problem.domain)):
+        if kind == "periodic":
+            length = high - low
+            displacements[:, axis] = (displacements[:, axis] + length / 2) % length - length / 2
+    return displacements
 
 
 def check_settings(
