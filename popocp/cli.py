@@ -21,6 +21,7 @@ from pathlib import Path
 from popocp._version import __version__
 from popocp.errors import SpecError, quote
 from popocp.optimize.registry import METHODS
+from popocp.spec.limits import MAX_ANIMATION_FRAMES
 from popocp.spec.validation import section_defaults
 
 
@@ -274,6 +275,12 @@ def _solve(args) -> int:
     guess = None
     if args.guess is not None:
         guess = read_controls(args.guess, problem)
+    if args.animation and problem.intervals + 1 > MAX_ANIMATION_FRAMES:
+        raise SpecError(
+            f"one frame per interval boundary: {problem.intervals + 1:,} frames, above the limit of "
+            f"{MAX_ANIMATION_FRAMES:,} (at most {MAX_ANIMATION_FRAMES - 1:,} intervals)",
+            source="--animation",
+        )
     drawer = None if args.no_figures else figure_process()  # pyplot loads in its process while this one solves
     if drawer is None and not args.no_figures:
         preload_pyplot()

@@ -167,3 +167,25 @@ def test_animate_selects_states_by_name_and_rejects_unknown_ones():
     finally:
         plt.close("all")
         gc.collect()
+
+
+def test_an_animation_of_more_frames_than_the_limit_is_refused_before_drawing(monkeypatch, tmp_path, capsys):
+    """``movie`` (behind ``Result.animate`` and the GIF) refuses more than MAX_ANIMATION_FRAMES frames, and
+    ``popocp solve --animation`` refuses such a spec before it solves."""
+    import matplotlib.pyplot as plt
+
+    from popocp.cli import main
+    from popocp.plotting import animation
+
+    result = popocp.solve(two_state_problem(cells=20, intervals=6))
+    monkeypatch.setattr(animation, "MAX_ANIMATION_FRAMES", 6)
+    figures = plt.get_fignums()
+    with pytest.raises(ValueError, match="7 frames, above the limit of 6"):
+        animation.movie(result)
+    assert plt.get_fignums() == figures  # nothing drawn
+    spec = ROOT / "problems" / "milutinovic_lima_2006.yaml"
+    assert main(["solve", str(spec), "--set", "intervals=501", "--animation", "-o", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    message = "one frame per interval boundary: 502 frames, above the limit of 501 (at most 500 intervals)"
+    assert err == [f"popocp: error: --animation: {message}"]
+    assert not (tmp_path / "x").exists()

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, cast
 import numpy as np
 
 from popocp.plotting import figures as plots
+from popocp.spec.limits import MAX_ANIMATION_FRAMES
 
 if TYPE_CHECKING:
     from matplotlib.animation import FuncAnimation
@@ -148,8 +149,9 @@ def movie(result: Result, states: Sequence[str | int] | None = None) -> tuple[Fi
     Raises
     ------
     ValueError
-        As :func:`shown_states`.
+        As :func:`shown_states`, or for more than :data:`~popocp.spec.limits.MAX_ANIMATION_FRAMES` frames.
     """
+    check_frames(len(result.t))
     indices = shown_states(result, states)
     layout = _plane_movie if result.problem.dimension == 2 else _line_movie
     figure, update = layout(result, indices)
@@ -159,6 +161,15 @@ def movie(result: Result, states: Sequence[str | int] | None = None) -> tuple[Fi
         engine.execute(figure)
     figure.set_layout_engine("none")
     return figure, update
+
+
+def check_frames(frames: int) -> None:
+    """Refuse an animation of more than :data:`~popocp.spec.limits.MAX_ANIMATION_FRAMES` frames (ValueError)."""
+    if frames > MAX_ANIMATION_FRAMES:
+        raise ValueError(
+            f"an animation has one frame per interval boundary: {frames:,} frames, above the limit of "
+            f"{MAX_ANIMATION_FRAMES:,} (at most {MAX_ANIMATION_FRAMES - 1:,} intervals)"
+        )
 
 
 def _line_movie(result: Result, indices: list[int]) -> tuple[Figure, Update]:

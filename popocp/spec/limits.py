@@ -106,3 +106,7 @@ MAX_VEHICLES = 1_000
 
 MAX_FRAMES = 1_000
 """Most frames of a platoon scenario's animation (``frames``)."""
+
+MAX_ANIMATION_FRAMES = 501
+"""Most frames of a result's animation (``popocp solve --animation``, ``Result.animate``): one per interval
+boundary, so at most 500 intervals. The GIF's frames are kept in memory until it is written, some 2 MB each."""
