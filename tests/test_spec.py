@@ -398,6 +398,13 @@ def test_a_control_cannot_take_the_name_of_a_time_column_of_controls_csv(tmp_pat
     assert error.path == "controls[0].name" and "time column of controls.csv" in error.reason
 
 
+@pytest.mark.parametrize("shift", [100, -100, 1e300])
+def test_a_shift_must_be_less_than_the_intervals(tmp_path, shift):
+    path = mutated(tmp_path, lambda d: d["multistart"].update(shifts=[-3, shift]))
+    error = load_error(path)
+    assert error.path == "multistart.shifts[1]" and "from -99 to 99" in error.reason
+
+
 def test_duplicate_state_names(tmp_path):
     path = mutated(tmp_path, lambda d: d["states"][1].update(name="left"))
     error = load_error(path)

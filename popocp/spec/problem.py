@@ -226,7 +226,7 @@ class MultistartSettings:
     random
         Number of uniform random guesses after the spec's guess.
     shifts
-        The first optimum shifted by these numbers of intervals, as further starts.
+        The first optimum shifted by these numbers of intervals, as further starts (each of magnitude below K).
     seed
         Seed of the random guesses.
     """
@@ -746,6 +746,13 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[Path_, int] 
             ("multistart", "random" if random_starts > len(shifts) else "shifts"),
             f"1 + random + shifts = {1 + random_starts + len(shifts):,} starts, above {limits.MAX_STARTS} (the limit)",
         )
+    for i, shift in enumerate(shifts):
+        if not -intervals < shift < intervals:
+            raise fail(
+                ("multistart", "shifts", i),
+                f"a shift moves the optimum by whole intervals: from {1 - intervals} to {intervals - 1} "
+                f"(got {shift:g})",
+            )
     for section in ("ipopt", "options"):
         for key in merged["solver"].get(section, {}):
             if FILE_OPTIONS.search(key):
