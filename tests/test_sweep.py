@@ -85,6 +85,9 @@ def test_values_ranges_and_yaml_lists_are_parsed():
     assert parse_variation("parameters.k1=0:1:3").values == (0, 0.5, 1)
     assert parse_variation("multistart.shifts=[], [1, -1]").values == ([], [1, -1])
     assert parse_variation("discretization.scheme=upwind1,upwind5").values == ("upwind1", "upwind5")
+    assert parse_variation("epsilon=.5:2.:2").values == (0.5, 2.0)
+    for malformed in ("1..2:3:4", ".:1:2", "1.2.3:4:5"):  # not a range: one value (a string, refused later)
+        assert parse_variation(f"epsilon={malformed}").values == (malformed,)
     for bad, reason in (
         ("epsilon", "is not KEY=V1"),
         ("epsilon=", "has no values"),

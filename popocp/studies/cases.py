@@ -27,9 +27,9 @@ from popocp.spec.problem import Problem
 MAX_CASES = 10_000
 
 #: ``START:STOP:N`` or ``START:STOP:N:log``: N evenly (or logarithmically) spaced values from START to STOP.
+_NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 _RANGE = re.compile(
-    r"\s*(?P<start>[-+]?[0-9.]+(?:[eE][-+]?\d+)?)\s*:\s*(?P<stop>[-+]?[0-9.]+(?:[eE][-+]?\d+)?)"
-    r"\s*:\s*(?P<count>\d+)\s*(?::\s*(?P<log>log)\s*)?"
+    rf"\s*(?P<start>{_NUMBER})\s*:\s*(?P<stop>{_NUMBER})\s*:\s*(?P<count>\d+)\s*(?::\s*(?P<log>log)\s*)?"
 )
 
 #: Characters of a case id (hex digits of the SHA-256).
