@@ -354,6 +354,8 @@ def test_a_bad_value_in_one_case_exits_2_before_anything_runs(capsys, tmp_path):
         (["--vary", "epsilon=1,1"], "case 1 (epsilon=1) is the same problem as case 0"),
         (["--vary", "nonsense[=3"], "cannot parse setting"),
         (["--vary", "epsilon=1", "--robots", 1], "--robots must be 0 or from 2"),
+        (["--vary", "controls[0].max=2,1e300"], "case 1 (controls[0].max=1e+300): controls[0].max: 10 intervals"),
+        (["--vary", "transitions[4].rate=1,1e300"], "case 1 (transitions[4].rate=1e+300): transitions[4].rate: "),
     ):
         code, out, err = sweep_cli(capsys, *arguments, "-o", out_dir)
         assert code == 2 and reason in err and len(err.splitlines()) == 1, err

@@ -74,12 +74,35 @@ def reduced_problem(problem: Problem, cells: int | tuple[int, ...] | None = None
         setting that causes it (a rate, a control bound or a velocity), or if
         a discretised array is not finite (see :meth:`Problem.discretize`).
     """
+    disc, steps = _discretized(problem, cells)
+    return ReducedProblem(disc, problem.intervals, problem.horizon, problem.objective.on(disc, problem.interval), steps)
+
+
+def check_discretization(problem: Problem) -> None:
+    """Refuse ``problem`` where its solve would, on its grid, before anything is built or solved.
+
+    A sweep runs this on every case first. It discretises the spec (whose arrays must be finite), and for a
+    finite horizon checks the RK4 steps and the diffusion's half step as :func:`reduced_problem` does.
+
+    Raises
+    ------
+    SpecError
+        As :func:`reduced_problem` (or :meth:`Problem.discretize` for a stationary design).
+    """
+    if problem.stationary:
+        problem.discretize()
+    else:
+        _discretized(problem, None)
+
+
+def _discretized(problem: Problem, cells: int | tuple[int, ...] | None) -> tuple[Discretization, int]:
+    """The discretisation and the RK4 steps per interval of :func:`reduced_problem`, checked."""
     disc = problem.discretize(cells=cells)
     steps = problem.transcription.steps_per_interval
     if steps is None or cells is not None:
         steps = _automatic_steps(problem, disc)
     check_diffusion(problem, disc, problem.interval / steps)
-    return ReducedProblem(disc, problem.intervals, problem.horizon, problem.objective.on(disc, problem.interval), steps)
+    return disc, steps
 
 
 def check_diffusion(problem: Problem, disc: Discretization, h: float) -> None:

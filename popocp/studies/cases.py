@@ -1,8 +1,9 @@
 """The cases of a sweep: ``--vary KEY=...`` parsed, combined (Cartesian product or zip) and validated.
 
 A case is the spec with one value of every varied key set, exactly as ``--set KEY=VALUE`` would set it. Every
-case is built and validated (:meth:`popocp.Problem.with_settings`) before anything is solved, so a bad value in
-case 37 fails at once and names the case. A case's identity is the hash of its effective spec and of how it is
+case is built and validated (:meth:`popocp.Problem.with_settings`, and on its grid
+:func:`~popocp.optimize.solve.check_discretization`) before anything is solved, so a bad value in case 37 fails at
+once and names the case. A case's identity is the hash of its effective spec and of how it is
 run (:func:`case_id`), not its position in the sweep: that is what ``--resume`` looks for.
 """
 
@@ -20,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from popocp.errors import SpecError, quote, shorten
+from popocp.optimize.solve import check_discretization
 from popocp.spec.loading import read_yaml
 from popocp.spec.problem import Problem
 
@@ -170,8 +172,9 @@ def build_cases(base: Problem, settings: Sequence[Mapping[str, Any]], run: Mappi
     Raises
     ------
     SpecError
-        ``case 37 (key=value): <what is wrong>`` for the first case whose spec is invalid, or for a case that
-        repeats an earlier one (the same effective spec).
+        ``case 37 (key=value): <what is wrong>`` for the first case whose spec is invalid or whose solve would
+        refuse it on its grid (:func:`~popocp.optimize.solve.check_discretization`: RK4 steps, diffusion), or for
+        a case that repeats an earlier one (the same effective spec).
     """
     cases: list[Case] = []
     seen: dict[str, int] = {}
@@ -179,6 +182,7 @@ def build_cases(base: Problem, settings: Sequence[Mapping[str, Any]], run: Mappi
         case = Case(index, values, base, "")
         try:
             problem = base.with_settings(values)
+            check_discretization(problem)
         except SpecError as error:
             where = f"{error.path}: " if error.path else ""
             raise SpecError(f"{case.label}: {where}{error.reason}", source=error.source, line=error.line) from None
