@@ -126,6 +126,14 @@ def test_reducible_chain_is_refused():
         design.at(np.array([0.0, 0.0, 1.0, 1.0]))
 
 
+def test_a_reducible_chain_is_reported_in_one_line():
+    """The sparse LU's own message runs over several lines; the error keeps to one."""
+    from popocp.optimize.stationary import _reducible
+
+    error = _reducible(np.array([0.0, 0.0, 2.0, 0.0]), "failed to factorize matrix at line 110 in file\n  x.c\n")
+    assert "\n" not in str(error) and "(failed to factorize matrix at line 110 in file x.c)" in str(error)
+
+
 def test_spec_horizon_stationary():
     problem = coverage()
     assert problem.stationary and problem.intervals == 1 and problem.interval == 1.0

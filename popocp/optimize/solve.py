@@ -21,7 +21,7 @@ from popocp.optimize.indirect import NCGOptions, projected_ncg
 from popocp.optimize.reduced import ReducedProblem
 from popocp.optimize.result import Result, Start
 from popocp.optimize.solution import Solution
-from popocp.optimize.stationary import StationaryProblem, solve_nlp as solve_stationary_nlp
+from popocp.optimize.stationary import ReducibleChain, StationaryProblem, solve_nlp as solve_stationary_nlp
 from popocp.optimize.switching import schedule_switching_times
 from popocp.spec.limits import MAX_DIFFUSION_BAND, MAX_DIFFUSION_NUMBER, MAX_RK4_STEPS, MAX_STATE_VALUES
 from popocp.spec.problem import STATIONARY, Problem, grid_label
@@ -523,18 +523,23 @@ def solve_stationary(
     stationary = stationary_problem(problem)
     given = None if guess is None else np.asarray(guess, dtype=float).reshape(1, -1)
     starts: list[Start] = []
-    for label, start in first_guesses(problem, given, multistart):
-        if announce:
-            announce(_start_line(problem, label, f"stationary/{nlp.label}"))
-        solution = _timed(solve_stationary_nlp, stationary, start, nlp, problem.solver.options, verbose)
-        point = stationary.at(solution.controls[0])
-        starts.append(Start(label, point.J, point.J_eps, solution))
-    winner = _best(starts)
-    controls = winner.solution.controls
-    point = stationary.at(controls[0])
-    fine = stationary_problem(problem, problem.discretization.fine_shape)
+    try:
+        for label, start in first_guesses(problem, given, multistart):
+            if announce:
+                announce(_start_line(problem, label, f"stationary/{nlp.label}"))
+            solution = _timed(solve_stationary_nlp, stationary, start, nlp, problem.solver.options, verbose)
+            point = stationary.at(solution.controls[0])
+            starts.append(Start(label, point.J, point.J_eps, solution))
+        winner = _best(starts)
+        controls = winner.solution.controls
+        point = stationary.at(controls[0])
+        fine = stationary_problem(problem, problem.discretization.fine_shape)
+        fine_J = fine.at(controls[0]).J
+        gap = point.gap
+    except ReducibleChain as error:  # raised by the design, which does not know the spec: name it here
+        located = problem.error(("controls",), error.reason)
+        raise ReducibleChain(error.reason, source=located.source, path=located.path, line=located.line) from None
     disc = stationary.discretization
-    gap = point.gap
     return _result(
         problem,
         disc,
@@ -548,7 +553,7 @@ def solve_stationary(
         rho=np.repeat(point.rho.reshape(problem.model.n_states, 1, disc.grid.size), 2, axis=1),
         J=point.J,
         J_eps=point.J_eps,
-        J_fine=fine.at(controls[0]).J,
+        J_fine=fine_J,
         fine_cells=int(np.prod(problem.discretization.fine_shape)),
         mass_out=float(1.0 - stationary.volumes @ point.rho),
         min_density=float(np.min(point.rho)),

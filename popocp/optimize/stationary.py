@@ -50,7 +50,7 @@ from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
-from popocp.errors import SpecError
+from popocp.errors import SpecError, shorten
 
 if TYPE_CHECKING:
     import scipy.sparse as sp
@@ -254,8 +254,8 @@ class StationaryProblem:
 def _reducible(controls: np.ndarray, detail: str) -> ReducibleChain:
     return ReducibleChain(
         f"at the controls {np.array2string(controls, precision=4)} the chain is reducible: the "
-        f"stationary density is not unique ({detail}); keep the rates that connect the states "
-        f"and zones away from 0 (control min > 0) or add diffusion"
+        f"stationary density is not unique ({shorten(' '.join(detail.split()))}); keep the rates that connect the "
+        f"states and zones away from 0 (control min > 0) or add diffusion"
     )
 
 
