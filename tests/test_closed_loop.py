@@ -122,9 +122,10 @@ def test_true_problem_absorbs_the_rate_factor_into_the_controls(paper):
     true = true_problem(problem, parse_disturbances(problem, ["rate_factor=2"]))
     assert [c.upper for c in true.controls] == [4.0, 4.0, 4.0]
     assert true.objective.epsilon == pytest.approx(problem.objective.epsilon / 4)
-    # the commanded u under doubled rates is the nominal model under 2u
+    # the commanded u under doubled rates is the nominal model under 2u (with its bounds doubled to allow 2u)
+    doubled = problem.with_settings({f"controls[{i}].max": 4.0 for i in range(3)})
     assert popocp.evaluate(true, 2 * plan.controls).J == pytest.approx(
-        popocp.evaluate(problem, 2 * plan.controls).J, rel=1e-12
+        popocp.evaluate(doubled, 2 * plan.controls).J, rel=1e-12
     )
     assert true_problem(problem, parse_disturbances(problem, ["command_loss=0.3"])) is None
 

@@ -53,17 +53,14 @@ def problem_and_controls(source: Result | Problem, controls: np.ndarray | None) 
     Raises
     ------
     ValueError
-        A Problem without controls, or controls of the wrong shape.
+        A Problem without controls; a :class:`~popocp.errors.SpecError` for controls of the wrong shape, not
+        finite or outside the bounds (:meth:`Problem.checked_controls`).
     """
     if isinstance(source, Result):
         return source.problem, source.controls
     if controls is None:
         raise ValueError("controls are required with a Problem (or pass a Result)")
-    controls = np.asarray(controls, dtype=float)
-    expected = (source.intervals, len(source.controls))
-    if controls.shape != expected:
-        raise ValueError(f"controls have shape {controls.shape}, the problem needs {expected}")
-    return source, controls
+    return source, source.checked_controls(controls)
 
 
 @dataclass(frozen=True)

@@ -233,7 +233,7 @@ def evaluate(problem: Problem, controls: np.ndarray, *, cells: int | tuple[int, 
     -------
     Evaluation
     """
-    return _evaluation(problem, reduced_problem(problem, cells), controls)
+    return _evaluation(problem, reduced_problem(problem, cells), problem.checked_controls(controls))
 
 
 def fine_value(problem: Problem, controls: np.ndarray) -> tuple[float, int]:
@@ -354,7 +354,7 @@ def first_guesses(
         ``(label, (K, C) controls)`` per start.
     """
     if guess is not None:
-        return [("given guess", np.asarray(guess, dtype=float))]
+        return [("given guess", problem.checked_controls(guess, "guess"))]
     guesses = starting_guesses(problem)
     return guesses if multistart else guesses[:1]
 

@@ -441,6 +441,35 @@ class Problem:
             return self.initial_guess.copy()
         return np.tile([c.guess for c in self.controls], (self.intervals, 1))
 
+    def checked_controls(self, controls: Any, what: str = "controls") -> np.ndarray:
+        """``controls`` as a ``(K, C)`` float array, if they are finite and inside the bounds of every control.
+
+        Raises
+        ------
+        SpecError
+            Naming ``what`` (e.g. ``guess``), for another shape, a value that is not finite, or one outside its
+            control's ``[min, max]`` (rates are never negative; a schedule beyond the bounds is not this problem's).
+        """
+        try:
+            array = np.asarray(controls, dtype=float)
+        except (TypeError, ValueError):
+            raise SpecError(f"must be numbers, got {type(controls).__name__}", source=what) from None
+        expected = (self.intervals, len(self.controls))
+        if array.shape != expected:
+            raise SpecError(f"have shape {array.shape}, the problem needs {expected}", source=what)
+        if not np.all(np.isfinite(array)):
+            raise SpecError("must be finite", source=what)
+        lower, upper = self.model.control_lower, self.model.control_upper
+        outside = (array < lower) | (array > upper)
+        if np.any(outside):
+            k, c = (int(i) for i in np.argwhere(outside)[0])
+            raise SpecError(
+                f"{self.control_names[c]} = {array[k, c]:g} on interval {k} is outside its bounds "
+                f"[{lower[c]:g}, {upper[c]:g}]",
+                source=what,
+            )
+        return array
+
     def with_settings(self, settings: Mapping[str, Any] | Iterable[str]) -> Problem:
         """A copy with ``key.path`` settings applied and validated, e.g. ``{"discretization.cells": 200}``."""
         return build_problem(apply_overrides(dict(self.data), settings), self.source, self.lines)
