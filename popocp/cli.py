@@ -338,11 +338,12 @@ def _summary_text(result, directory: Path) -> str:
 
 def _compare(args) -> int:
     from popocp.analysis.compare import compare
-    from popocp.io import write_json
+    from popocp.io import refuse_symlink, write_json
     from popocp.plotting.figures import save_figure
 
     problem = _load(args)
     directory = output_directory(args.output, Path("runs") / f"{problem.name}-compare")
+    refuse_symlink(directory)
     comparison = compare(problem, announce=_announce)
     comparison.direct.save(directory / "direct")
     comparison.indirect.save(directory / "indirect")
@@ -387,13 +388,14 @@ def _controlled_source(args, command: str):
 
 def _check(args) -> int:
     from popocp.analysis.pmp import CheckOptions, check
-    from popocp.io import write_json
+    from popocp.io import refuse_symlink, write_json
     from popocp.plotting.figures import save_figure
     from popocp.spec.limits import MAX_CELLS
 
     if args.cells is not None and args.cells < 1:
         raise SpecError(f"--cells must be positive (got {args.cells})", source="command line")
     problem, controls, multipliers, source, directory = _controlled_source(args, "check")
+    refuse_symlink(directory)
     if problem.stationary:
         raise SpecError(
             "horizon: stationary has no minimum principle in time to check; its optimum satisfies the "
@@ -424,13 +426,14 @@ def _check_parallel(args) -> None:
 
 def _simulate(args) -> int:
     from popocp.analysis.agents import check_arguments, simulate
-    from popocp.io import write_json
+    from popocp.io import refuse_symlink, write_json
     from popocp.plotting.figures import save_figure
 
     if args.robots < 2:
         raise SpecError(f"--robots must be at least 2 (got {args.robots})", source="command line")
     _check_parallel(args)
     problem, controls, _, _, directory = _controlled_source(args, "simulate")
+    refuse_symlink(directory)
     try:
         check_arguments(problem, args.robots, args.seed, args.dt)
     except ValueError as error:

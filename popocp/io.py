@@ -65,6 +65,21 @@ def read_text(path: str | Path, limit: int, what: str) -> str:
         raise SpecError(f"cannot read {what}: {read_error(error)}", source=str(path)) from None
 
 
+def read_json(path: Path, what: str) -> Any:
+    """A JSON file of at most :data:`~popocp.spec.limits.MAX_RESULT_FILE_BYTES` bytes read with :func:`read_bounded`.
+
+    Raises
+    ------
+    SpecError
+        As :func:`read_bounded`, or ``FILE: not valid JSON: <why>``.
+    """
+    data = read_bounded(path, MAX_RESULT_FILE_BYTES, what)
+    try:
+        return json.loads(data)
+    except ValueError as error:
+        raise SpecError(f"not valid JSON: {str(error).splitlines()[0]}", source=str(path)) from None
+
+
 def write_atomic(path: Path, data: bytes | str) -> None:
     """Write a file so that readers see either the old or the complete new content.
 
@@ -154,8 +169,7 @@ def replaceable(directory: Path, marker: str) -> bool:
         a result that this process may not write (it would be replaced, but could not be removed).
     """
     try:
-        if directory.is_symlink():
-            raise SpecError("cannot write: is a symbolic link; name the directory itself", source=str(directory))
+        refuse_symlink(directory)
         if not directory.exists():
             return False
         if not directory.is_dir():
@@ -178,6 +192,39 @@ def replaceable(directory: Path, marker: str) -> bool:
             source=str(directory),
         )
     return True
+
+
+def refuse_symlink(path: Path) -> None:
+    """Refuse to write to ``path`` if it is a symbolic link: what it names is elsewhere, not what the user named.
+
+    Raises
+    ------
+    SpecError
+        ``PATH: cannot write: is a symbolic link; name the directory itself``.
+    """
+    if path.is_symlink():
+        raise SpecError("cannot write: is a symbolic link; name the directory itself", source=str(path))
+
+
+def refuse_links_inside(directory: Path) -> None:
+    """Refuse an output ``directory`` that holds a symbolic link at any depth: a write there would follow it out.
+
+    The links themselves are not followed (nor are the directories they name searched).
+
+    Raises
+    ------
+    SpecError
+        ``LINK: cannot write: is a symbolic link inside the output directory; ...`` for the first link found.
+    """
+    for root, directories, files in os.walk(directory):
+        for name in sorted((*directories, *files)):
+            path = Path(root, name)
+            if path.is_symlink():
+                raise SpecError(
+                    "cannot write: is a symbolic link inside the output directory, which popocp does not write "
+                    "through; remove it or choose another -o",
+                    source=str(path),
+                )
 
 
 #: The file that marks each kind of popocp output directory (a JSON object with ``popocp_version``), and the

@@ -475,6 +475,27 @@ def test_a_symlink_or_the_current_directory_as_output_is_refused_before_any_solv
     assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "link"] and not any((tmp_path / "empty").iterdir())
 
 
+@pytest.mark.parametrize(
+    "arguments",
+    [
+        ["sweep", PAPER, "--vary", "epsilon=1e-3,1e-2"],
+        ["compare", PAPER],
+        ["check", PAPER, "--controls", "c.csv"],
+        ["simulate", PAPER, "--controls", "c.csv", "--robots", "10"],
+    ],
+    ids=lambda arguments: arguments[0],
+)
+def test_a_symlink_as_output_is_refused_by_every_command_as_by_solve(capsys, tmp_path, arguments):
+    """They wrote into the directory that the link names, which the user did not name."""
+    write_controls_csv(tmp_path / "c.csv", ("u1", "u2", "u3"), 3.0, np.full((100, 3), 0.5))
+    (tmp_path / "elsewhere").mkdir()
+    (tmp_path / "link").symlink_to(tmp_path / "elsewhere")
+    code, out, err = run(capsys, [*arguments, "-o", tmp_path / "link"])
+    assert code == 2 and "start" not in out and "start" not in err
+    assert_one_error_line(err, f"{tmp_path / 'link'}: cannot write: is a symbolic link; name the directory itself")
+    assert not any((tmp_path / "elsewhere").iterdir())
+
+
 def test_an_output_directory_that_cannot_be_read_is_one_line(tmp_path, monkeypatch):
     from popocp.io import replaceable
 

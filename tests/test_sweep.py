@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -340,6 +341,118 @@ def test_resume_recomputes_nothing_and_only_what_is_missing(capsys, tmp_path):
         k: v for k, v in before.items() if first[1]["id"] not in k
     }
     assert [numbers(r) for r in rows(tmp_path)] == [numbers(r) for r in first]  # and gives the same numbers
+    # so is one whose robots' file lacks a value of the row (simulate.json is not among the summary's hashes)
+    (tmp_path / first[2]["directory"] / "simulate.json").write_text('{"J_mc": 123}')
+    code, out, _ = sweep_cli(capsys, *arguments, "--resume")
+    assert code == 0 and "resuming: 2 of 3 cases are done" in out
+    assert "case 2 (epsilon=0.01): running it again" in out and "simulate.json: 'ci95' is missing" in out
+    assert [numbers(r) for r in rows(tmp_path)] == [numbers(r) for r in first]
+
+
+#: The arguments of the two-case sweep that the tests of a damaged directory resume.
+TWO_CASES = ("--vary", "epsilon=1e-3,1e-2", "--workers", 1)
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory) -> Path:
+    """A finished two-case sweep, run once; each test resumes a copy of it."""
+    out = tmp_path_factory.mktemp("finished") / "sweep"
+    assert main(["sweep", str(PAPER_SPEC), *SMALL, "--no-figures", *map(str, TWO_CASES), "-o", str(out)]) == 0
+    return out
+
+
+def edit_summary(folder: Path, change) -> None:
+    summary = json.loads((folder / "summary.json").read_text())
+    change(summary)
+    (folder / "summary.json").write_text(json.dumps(summary))
+
+
+@pytest.mark.parametrize(
+    ("damage", "wanted"),
+    [
+        pytest.param(  # the report: J_fine changed by hand, density.npz lost
+            lambda folder: (edit_summary(folder, lambda s: s.update(J_fine=123)), (folder / "density.npz").unlink()),
+            "incomplete result directory: density.npz is missing",
+            id="tampered-summary-and-missing-file",
+        ),
+        pytest.param(
+            lambda folder: edit_summary(folder, lambda s: s["switching_times"].update(u1=[0.5])),
+            "summary.json: switching_times: is not that of this case and of its files",
+            id="tampered-switching-times",
+        ),
+        pytest.param(
+            lambda folder: (folder / "controls.csv").write_text((folder / "controls.csv").read_text() + "\n"),
+            "controls.csv: does not match the hash in summary.json",
+            id="changed-file",
+        ),
+        pytest.param(
+            lambda folder: (folder / "spec.yaml").unlink(),
+            "incomplete result directory: spec.yaml is missing",
+            id="missing-file",
+        ),
+        pytest.param(
+            lambda folder: edit_summary(folder, lambda s: s.pop("J")), "'J' is missing (a required key)", id="no-J"
+        ),
+        pytest.param(
+            lambda folder: edit_summary(folder, lambda s: s.update(switching_times=5)),
+            "summary.json: switching_times: is not that of this case",
+            id="switching-times-5",
+        ),
+        pytest.param(
+            lambda folder: (folder / "summary.json").write_text('{"popocp_version": '),
+            "summary.json: not valid JSON",
+            id="summary-not-json",
+        ),
+    ],
+)
+def test_resume_runs_again_a_case_whose_directory_is_incomplete_changed_or_corrupt(
+    capsys, tmp_path, finished, damage, wanted
+):
+    out = tmp_path / "sweep"
+    shutil.copytree(finished, out)
+    first = rows(out)
+    damaged, kept = (out / first[1]["directory"], out / first[0]["directory"])
+    damage(damaged)
+    before = stamps(out)
+    code, stdout, err = sweep_cli(capsys, *TWO_CASES, "-o", out, "--resume")
+    assert code == 0 and err == ""
+    said = [line for line in stdout.splitlines() if "running it again" in line]
+    assert len(said) == 1 and said[0].startswith("popocp: case 1 (epsilon=0.01): running it again, its directory is")
+    assert str(damaged) in said[0] and wanted in said[0]
+    assert "resuming: 1 of 2 cases are done" in stdout
+    assert [numbers(r) for r in rows(out)] == [numbers(r) for r in first]  # as the first run, not the damage
+    assert {k: v for k, v in stamps(out).items() if k.startswith(str(kept.relative_to(out)))} == {
+        k: v for k, v in before.items() if k.startswith(str(kept.relative_to(out)))
+    }
+    again = popocp.Result.load(damaged)  # a complete result again, with the first run's numbers
+    assert (again.J, again.J_fine, again.iterations) == (first[1]["J"], first[1]["J_fine"], first[1]["iterations"])
+
+
+@pytest.mark.parametrize("link", ["cases", "case-file"])
+def test_resume_refuses_a_symbolic_link_inside_the_sweep_and_writes_nothing_through_it(
+    capsys, tmp_path, finished, link
+):
+    out, elsewhere = tmp_path / "sweep", tmp_path / "elsewhere"
+    shutil.copytree(finished, out)
+    first = rows(out)
+    if link == "cases":  # the cases moved elsewhere, one of them lost
+        (out / "cases").rename(elsewhere)
+        shutil.rmtree(elsewhere / first[1]["id"])
+        (out / "cases").symlink_to(elsewhere, target_is_directory=True)
+        linked = out / "cases"
+    else:  # a file of a case is a link to a file of another case elsewhere
+        shutil.copytree(out / "cases", elsewhere)
+        linked = out / first[1]["directory"] / "controls.csv"
+        linked.unlink()
+        linked.symlink_to(elsewhere / first[0]["id"] / "controls.csv")
+    outside = {path: path.stat().st_mtime_ns for path in elsewhere.rglob("*")}
+    tables = (out / "sweep.json").read_bytes()
+    code, stdout, err = sweep_cli(capsys, *TWO_CASES, "-o", out, "--resume")
+    assert code == 2 and "resuming" not in stdout and "Traceback" not in err
+    message = "cannot write: is a symbolic link inside the output directory, which popocp does not write through"
+    assert err.splitlines() == [f"popocp: error: {linked}: {message}; remove it or choose another -o"]
+    assert {path: path.stat().st_mtime_ns for path in elsewhere.rglob("*")} == outside
+    assert (out / "sweep.json").read_bytes() == tables and not list(out.glob(".*"))
 
 
 def test_a_bad_value_in_one_case_exits_2_before_anything_runs(capsys, tmp_path):

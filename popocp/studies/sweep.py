@@ -13,7 +13,9 @@ The output directory holds
 ``sweep.json``'s ``status`` is ``running`` while the sweep runs, ``interrupted`` after Ctrl-C (or any error once
 it has started) and ``complete`` at the end. A case's directory appears at once when the case finishes
 (:func:`popocp.io.write_directory`), so ``--resume`` skips exactly the cases whose directory is there and re-runs
-the rest, even if the process was killed between two writes of the tables.
+the rest, even if the process was killed between two writes of the tables. A directory that is there but is not
+a complete, unchanged result of its case (what :meth:`popocp.Result.load` checks) is removed and its case run
+again; a symbolic link anywhere in the output directory is refused, so that nothing is written through it.
 
 The workers solve, draw and write each case into a temporary directory and send its files back; this process
 is the only one that writes the output directory, so nothing needs a shared file system. On a cluster, a case
@@ -34,6 +36,7 @@ import functools
 import io
 import json
 import math
+import shutil
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -44,8 +47,18 @@ import numpy as np
 
 from popocp._version import __version__
 from popocp.errors import SpecError, shorten
-from popocp.io import in_the_way, read_bounded, read_output, write_atomic, write_directory, write_json
-from popocp.spec.limits import MAX_RESULT_FILE_BYTES, MAX_ROBOTS
+from popocp.io import (
+    in_the_way,
+    read_json,
+    read_output,
+    refuse_links_inside,
+    refuse_symlink,
+    write_atomic,
+    write_directory,
+    write_error,
+    write_json,
+)
+from popocp.spec.limits import MAX_ROBOTS
 from popocp.studies.cases import Case, Variation, build_cases, combine
 from popocp.studies.executor import Executor, TaskError
 from popocp.studies.tasks import CasePlan, Task, case_row
@@ -317,10 +330,10 @@ def run(
     executor
         Where the cases run (entered here).
     resume
-        Skip the cases whose directory ``cases/<id>`` is complete; without it, a directory of an earlier
-        sweep is refused.
+        Skip the cases whose directory ``cases/<id>`` is complete and unchanged (:func:`_finished_row`); a case
+        whose directory is not is run again. Without it, a directory of an earlier sweep is refused.
     announce
-        Called with one-line messages (cases skipped, the dashboard's address).
+        Called with one-line messages (cases skipped or run again, the dashboard's address).
 
     Returns
     -------
@@ -330,7 +343,8 @@ def run(
     Raises
     ------
     SpecError
-        If ``directory`` is a file, holds something that is not a sweep, or (without ``resume``) an earlier sweep.
+        If ``directory`` is a file or a symbolic link, holds something that is not a sweep or a symbolic link
+        (at any depth), or (without ``resume``) holds an earlier sweep.
     KeyboardInterrupt
         After ``sweep.json`` says ``interrupted`` (as after any other error once the sweep has started) and
         holds every finished case; the cases' directories stay.
@@ -340,7 +354,7 @@ def run(
     _claim(directory, resume)
     todo = []
     for case in sweep.cases:
-        done = _finished_row(case, directory, sweep) if resume else None
+        done = _finished_row(case, directory, sweep, announce) if resume else None
         sweep.rows[case.index] = done or sweep.pending_row(case)
         if done is None:
             todo.append(case)
@@ -444,30 +458,108 @@ def case_seed(seed: int, identity: str) -> int:
     )
 
 
-def _finished_row(case: Case, directory: Path, sweep: Sweep) -> dict[str, Any] | None:
-    """The row of a case whose directory is complete and of this case (else None: it runs again)."""
+def _finished_row(
+    case: Case, directory: Path, sweep: Sweep, announce: Callable[[str], None] | None
+) -> dict[str, Any] | None:
+    """The row of a case whose directory ``cases/<id>`` is a complete, unchanged result of this case.
+
+    None if there is no such directory, or if it is not such a result: then ``announce`` says why and the
+    directory is removed, so that the case runs again into a new one.
+
+    Raises
+    ------
+    SpecError
+        If a directory that is not such a result cannot be removed.
+    """
     folder = directory / "cases" / case.id
-    try:
-        summary = json.loads(read_bounded(folder / "summary.json", MAX_RESULT_FILE_BYTES, "summary"))
-        simulation = (
-            json.loads(read_bounded(folder / "simulate.json", MAX_RESULT_FILE_BYTES, "simulation"))
-            if sweep.robots
-            else None
-        )
-    except (SpecError, ValueError):
+    if not folder.exists():
         return None
-    if (
-        not isinstance(summary, dict)
-        or summary.get("spec_sha256") != case.problem.sha256
-        or summary.get("method") != sweep.method
-    ):
+    try:
+        summary = _case_summary(case, folder, sweep.method)
+        simulation = _case_simulation(folder) if sweep.robots else None
+    except SpecError as error:
+        if announce:
+            announce(f"{case.label}: running it again, its directory is incomplete or changed: {error}")
+        _remove(folder)
         return None
     return {**sweep.pending_row(case), **case_row(summary, simulation)}
 
 
+def _remove(path: Path) -> None:
+    """Remove a file or a directory tree (without symbolic links: :func:`_claim` refused them).
+
+    Raises
+    ------
+    SpecError
+        ``PATH: cannot write: <why>`` if it cannot be removed.
+    """
+    try:
+        if path.is_dir():
+            shutil.rmtree(path)
+        else:
+            path.unlink()
+    except OSError as error:
+        raise write_error(path, error) from None
+
+
+def _case_summary(case: Case, folder: Path, method: str) -> dict[str, Any]:
+    """``summary.json`` of a case's directory that :meth:`popocp.Result.load` reads (complete, every file with
+    the hash that it records), of this case and method, with the iterations and switching times of its files.
+
+    Raises
+    ------
+    SpecError
+        Naming the file that is missing, changed or corrupt, or the value of ``summary.json`` that is wrong.
+    """
+    from popocp.optimize.result import Result
+
+    result = Result.load(folder)
+    path = folder / "summary.json"
+    summary = read_json(path, "summary")  # an object, as the load checked
+    expected = {
+        "spec_sha256": case.problem.sha256,
+        "method": method,
+        "iterations": result.iterations,
+        "switching_times": result.switching_times,
+    }
+    for key, value in expected.items():
+        if not isinstance(summary, dict) or summary.get(key) != value:
+            raise SpecError(f"{key}: is not that of this case and of its files", source=str(path))
+    return summary
+
+
+#: What a case's row reads of its ``simulate.json`` (:class:`popocp.analysis.agents.Simulation`).
+SIMULATION_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "required": ["J_mc", "ci95"],
+    "properties": {
+        "J_mc": {"type": "number"},
+        "ci95": {"type": "array", "items": {"type": "number"}, "minItems": 2, "maxItems": 2},
+    },
+}
+
+
+def _case_simulation(folder: Path) -> dict[str, Any]:
+    """``simulate.json`` of a case's directory, with what its row needs.
+
+    Raises
+    ------
+    SpecError
+        If it is missing, is not JSON or lacks a value of the row.
+    """
+    from popocp.spec.validation import failure, validate
+
+    path = folder / "simulate.json"
+    simulation = read_json(path, "simulation")
+    validate(simulation, SIMULATION_SCHEMA, failure(str(path), None), "simulate.json")
+    return dict(simulation)
+
+
 def _claim(directory: Path, resume: bool) -> None:
-    """Refuse an output directory that is a file, holds something else, or (without ``resume``) an old sweep."""
-    if directory.exists() or directory.is_symlink():
+    """Refuse an output directory that is a file or a symbolic link, holds something else or a symbolic link, or
+    (without ``resume``) an old sweep."""
+    refuse_symlink(directory)
+    if directory.exists():
         if not directory.is_dir():
             raise SpecError("cannot write: exists and is not a directory", source=str(directory))
         if any(directory.iterdir()):
@@ -480,6 +572,7 @@ def _claim(directory: Path, resume: bool) -> None:
                     "(finished cases are kept), or choose another -o",
                     source=str(directory),
                 )
+            refuse_links_inside(directory)
     directory.mkdir(parents=True, exist_ok=True)
 
 
