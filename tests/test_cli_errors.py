@@ -528,3 +528,10 @@ def test_a_read_only_result_in_the_way_is_refused_before_any_solve(capsys, tmp_p
     assert code == 2 and "start" not in stdout and "start" not in err
     assert_one_error_line(err, str(out), "the result in the way is read-only")
     assert (out / "summary.json").read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["kept"]
+
+
+def test_a_sweep_into_a_directory_under_a_file_is_one_line(capsys, tmp_path):
+    (tmp_path / "afile").write_text("hi")
+    code, _, err = run(capsys, ["sweep", PAPER, "--vary", "epsilon=1e-3,1e-2", "-o", tmp_path / "afile" / "sub"])
+    assert code == 2
+    assert_one_error_line(err, f"{tmp_path / 'afile' / 'sub'}: cannot write: Not a directory")

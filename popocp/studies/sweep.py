@@ -573,7 +573,10 @@ def _claim(directory: Path, resume: bool) -> None:
                     source=str(directory),
                 )
             refuse_links_inside(directory)
-    directory.mkdir(parents=True, exist_ok=True)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError as error:  # a parent that is a file, or no permission
+        raise write_error(directory, error) from None
 
 
 class _Tables:
