@@ -337,18 +337,13 @@ def _summary_text(result, directory: Path) -> str:
 
 
 def _compare(args) -> int:
-    from popocp.analysis.compare import compare
-    from popocp.io import refuse_symlink, write_json
-    from popocp.plotting.figures import save_figure
+    from popocp.analysis.compare import compare, replaceable
 
     problem = _load(args)
     directory = output_directory(args.output, Path("runs") / f"{problem.name}-compare")
-    refuse_symlink(directory)
+    replaceable(directory)  # a directory in the way fails now, not after both solves
     comparison = compare(problem, announce=_announce)
-    comparison.direct.save(directory / "direct")
-    comparison.indirect.save(directory / "indirect")
-    save_figure(comparison.plot(), directory / "compare.png")
-    write_json(directory / "compare.json", comparison.summary())
+    comparison.save(directory)
     print(comparison.table())
     print(f"written to {directory}")
     return 0 if comparison.direct.success and comparison.indirect.success else 1

@@ -229,7 +229,13 @@ def refuse_links_inside(directory: Path) -> None:
 
 #: The file that marks each kind of popocp output directory (a JSON object with ``popocp_version``), and the
 #: kind's name in messages.
-OUTPUT_KINDS = {"summary.json": "result", "closed_loop.json": "closed-loop study", "sweep.json": "sweep"}
+OUTPUT_KINDS = {
+    "summary.json": "result",
+    "closed_loop.json": "closed-loop study",
+    "sweep.json": "sweep",
+    "compare.json": "comparison",
+    "platoon.json": "platoon run",
+}
 
 
 def read_output(directory: Path, marker: str) -> dict[str, Any] | None:

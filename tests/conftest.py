@@ -128,3 +128,8 @@ def start_interruptible(
         )
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+def snapshot(directory: Path) -> dict[str, bytes]:
+    """The bytes of every file under ``directory`` by its path there: equal snapshots, a directory left as it was."""
+    return {str(path.relative_to(directory)): path.read_bytes() for path in directory.rglob("*") if path.is_file()}

@@ -28,6 +28,16 @@ ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "problems" / "milutinovic_lima_2006.yaml"
 PAPER_TEXT = PAPER.read_text()
 PAPER_DATA = yaml.safe_load(PAPER_TEXT)
+#: The input of each command that writes an output directory: the paper's spec, or a platoon scenario.
+INPUTS = {"platoon": ROOT / "problems" / "platoon_conflict.yaml"}
+#: The kinds of popocp output directories, by the name in messages, and the file that marks each.
+KINDS = {
+    "result": "summary.json",
+    "closed-loop study": "closed_loop.json",
+    "sweep": "sweep.json",
+    "comparison": "compare.json",
+    "platoon run": "platoon.json",
+}
 
 
 @pytest.fixture(autouse=True)
@@ -426,51 +436,61 @@ def test_iteration_limits_written_as_floats_are_integers():
     assert type(problem.solver.ncg["max_iter"]) is int and problem.solver.ncg["max_iter"] == 7
 
 
-@pytest.mark.parametrize("command", ["solve", "closed-loop"])
-def test_a_directory_in_the_way_is_refused_before_any_solve(capsys, tmp_path, command):
+@pytest.mark.parametrize(
+    ("command", "kind"),
+    [("solve", "result"), ("closed-loop", "closed-loop study"), ("compare", "comparison"), ("platoon", "platoon run")],
+)
+def test_a_directory_in_the_way_is_refused_before_any_solve(capsys, tmp_path, command, kind):
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "notes.txt").write_text("precious")
-    code, out, err = run(capsys, [command, PAPER, "-o", mine])
-    assert code == 2 and "start" not in out and "start" not in err  # no solve was announced
-    kind = {"solve": "result (no summary.json", "closed-loop": "closed-loop study (no closed_loop.json"}[command]
-    assert_one_error_line(err, str(mine), f"a directory that is not a popocp {kind} of one) is in the way")
+    code, out, err = run(capsys, [command, INPUTS.get(command, PAPER), "-o", mine])
+    assert code == 2 and out == "" and "start" not in err  # no solve or run was announced
+    wanted = f"a directory that is not a popocp {kind} (no {KINDS[kind]} of one) is in the way"
+    assert_one_error_line(err, str(mine), wanted)
     assert (mine / "notes.txt").read_text() == "precious" and sorted(p.name for p in tmp_path.iterdir()) == ["mine"]
 
 
 def test_another_kind_of_popocp_output_in_the_way_is_named(capsys, tmp_path):
-    """A sweep's directory given to solve, a solve's to sweep or closed-loop: the message says what is there."""
-    kinds = {"result": "summary.json", "closed-loop study": "closed_loop.json", "sweep": "sweep.json"}
-    for kind, marker in kinds.items():
+    """A sweep's directory given to solve, a solve's to sweep, compare or platoon: the message says what is there."""
+    for kind, marker in KINDS.items():
         (tmp_path / kind).mkdir()
         (tmp_path / kind / marker).write_text('{"popocp_version": "0.2.0"}')
     for command, wanted, other in [
         ("solve", "result", "sweep"),
+        ("solve", "result", "comparison"),
+        ("solve", "result", "platoon run"),
         ("closed-loop", "closed-loop study", "result"),
         ("sweep", "sweep", "result"),
         ("sweep", "sweep", "closed-loop study"),
+        ("compare", "comparison", "result"),
+        ("compare", "comparison", "platoon run"),
+        ("platoon", "platoon run", "result"),
+        ("platoon", "platoon run", "comparison"),
     ]:
         vary = ["--vary", "epsilon=1e-3,1e-2"] if command == "sweep" else []
-        code, out, err = run(capsys, [command, PAPER, *vary, "-o", tmp_path / other])
-        assert code == 2 and "start" not in out, (command, other)
-        message = f"a popocp {other} ({kinds[other]}), not a {wanted} ({kinds[wanted]}), is in the way"
+        code, out, err = run(capsys, [command, INPUTS.get(command, PAPER), *vary, "-o", tmp_path / other])
+        assert code == 2 and "start" not in out and "popocp: platoon" not in out, (command, other)
+        message = f"a popocp {other} ({KINDS[other]}), not a {wanted} ({KINDS[wanted]}), is in the way"
         assert_one_error_line(err, str(tmp_path / other), message)
-    assert sorted(p.name for p in (tmp_path / "sweep").iterdir()) == ["sweep.json"]
+    assert all([p.name for p in (tmp_path / kind).iterdir()] == [marker] for kind, marker in KINDS.items())
 
 
-@pytest.mark.parametrize("command", ["solve", "closed-loop"])
+@pytest.mark.parametrize("command", ["solve", "closed-loop", "compare", "platoon"])
 def test_a_symlink_or_the_current_directory_as_output_is_refused_before_any_solve(
     capsys, tmp_path, monkeypatch, command
 ):
-    """Both used to fail only after the solve, when the result was renamed into place."""
+    """solve and closed-loop used to fail only after the solve, when the result was renamed into place; compare and
+    platoon wrote into them."""
     (tmp_path / "empty").mkdir()
     (tmp_path / "link").symlink_to(tmp_path / "empty")
-    code, out, err = run(capsys, [command, PAPER, "-o", tmp_path / "link"])
-    assert code == 2 and "start" not in out and "start" not in err
+    source = INPUTS.get(command, PAPER)
+    code, out, err = run(capsys, [command, source, "-o", tmp_path / "link"])
+    assert code == 2 and out == "" and "start" not in err
     assert_one_error_line(err, str(tmp_path / "link"), "is a symbolic link")
     monkeypatch.chdir(tmp_path / "empty")
-    code, out, err = run(capsys, [command, PAPER, "-o", "."])
-    assert code == 2 and "start" not in out and "start" not in err
+    code, out, err = run(capsys, [command, source, "-o", "."])
+    assert code == 2 and out == "" and "start" not in err
     assert_one_error_line(err, "is the current directory or holds it")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "link"] and not any((tmp_path / "empty").iterdir())
 
@@ -494,6 +514,16 @@ def test_a_symlink_as_output_is_refused_by_every_command_as_by_solve(capsys, tmp
     assert code == 2 and "start" not in out and "start" not in err
     assert_one_error_line(err, f"{tmp_path / 'link'}: cannot write: is a symbolic link; name the directory itself")
     assert not any((tmp_path / "elsewhere").iterdir())
+
+
+@pytest.mark.parametrize("command", ["compare", "platoon"])
+def test_a_file_as_output_is_refused_before_any_solve(capsys, tmp_path, command):
+    """compare failed only after both solves; platoon after its runs."""
+    (tmp_path / "file").write_text("x")
+    code, out, err = run(capsys, [command, INPUTS.get(command, PAPER), "-o", tmp_path / "file"])
+    assert code == 2 and out == ""
+    assert_one_error_line(err, str(tmp_path / "file"), "exists and is not a directory")
+    assert (tmp_path / "file").read_text() == "x"
 
 
 def test_an_output_directory_that_cannot_be_read_is_one_line(tmp_path, monkeypatch):
@@ -535,3 +565,24 @@ def test_a_sweep_into_a_directory_under_a_file_is_one_line(capsys, tmp_path):
     code, _, err = run(capsys, ["sweep", PAPER, "--vary", "epsilon=1e-3,1e-2", "-o", tmp_path / "afile" / "sub"])
     assert code == 2
     assert_one_error_line(err, f"{tmp_path / 'afile' / 'sub'}: cannot write: Not a directory")
+
+
+def test_a_comparison_with_a_read_only_result_in_it_is_refused_before_any_solve(capsys, tmp_path, monkeypatch):
+    """Replaced, its indirect/ could not be removed: the new comparison was in place, a half-removed .old left."""
+    out = tmp_path / "cmp"
+    for marker in ("compare.json", "direct/summary.json", "indirect/summary.json"):
+        (out / marker).parent.mkdir(parents=True, exist_ok=True)
+        (out / marker).write_text('{"popocp_version": "0.2.0"}')
+    real_access = os.access
+    locked = out / "indirect"
+    monkeypatch.setattr(os, "access", lambda path, mode: False if Path(path) == locked else real_access(path, mode))
+    code, stdout, err = run(capsys, ["compare", PAPER, "-o", out])
+    assert code == 2 and stdout == ""
+    assert_one_error_line(err, str(locked), "the result in the way is read-only")
+    assert sorted(str(p.relative_to(out)) for p in out.rglob("*")) == [
+        "compare.json",
+        "direct",
+        "direct/summary.json",
+        "indirect",
+        "indirect/summary.json",
+    ]

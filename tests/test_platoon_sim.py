@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import errno
 import hashlib
 import json
 import math
@@ -15,16 +16,22 @@ import numpy as np
 import pytest
 import yaml
 
+import popocp
 from popocp import SpecError, cli
+from popocp.io import write_error
 from popocp.platoon.scenario import Combination, build_scenario, load
 from popocp.platoon.simulate import references, simulate
 from popocp.platoon.vehicles import Holonomic, Kanayama, LookAhead, track
+
+from .conftest import snapshot
 
 ROOT = Path(__file__).resolve().parents[1]
 PATH = ROOT / "problems" / "platoon_path.yaml"
 SINGULARITY = ROOT / "problems" / "platoon_singularity.yaml"
 CONFLICT = ROOT / "problems" / "platoon_conflict.yaml"
 SHORT = ("duration=6", "snapshots=[0, 3, 6]")
+#: A quick run of the conflict scenario, without figures.
+QUICK = ["platoon", str(CONFLICT), "--set=duration=2", "--no-figures", "-o", "out"]
 
 
 def _digest(scenario_file: str, settings: tuple[str, ...], vehicle: int) -> tuple[int, str, str]:
@@ -206,7 +213,7 @@ def test_cli_writes_every_output(in_tmp, capsys, scenario, settings):
     argv = ["platoon", str(scenario), "-o", "out"] + [f"--set={s}" for s in settings]
     assert cli.main(argv) == 0
     out = in_tmp / "out"
-    summary = json.loads((out / "summary.json").read_text())
+    summary = json.loads((out / "platoon.json").read_text())
     loaded = load(scenario, settings)
     assert [row["combination"] for row in summary["runs"]] == [c.label for c in loaded.combinations]
     assert summary["levels"] == [entry.name for entry in loaded.levels]
@@ -222,7 +229,9 @@ def test_cli_writes_every_output(in_tmp, capsys, scenario, settings):
         assert len(rows) == len(run["t"]) and len(run["t"]) <= loaded.steps + 1
         for entry in loaded.levels:
             assert {f"sigma_min:{entry.name}", f"damping:{entry.name}"} <= set(rows[0])
-    assert not list(out.glob(".*.tmp"))
+    hashes = {name: hashlib.sha256(data).hexdigest() for name, data in snapshot(out).items()}
+    assert summary["files"] == {name: digest for name, digest in hashes.items() if name != "platoon.json"}
+    assert sorted(p.name for p in in_tmp.iterdir()) == ["out"]  # no staging directory left
     table = capsys.readouterr().out
     assert "| combination |" in table and "written to out" in table
     if scenario == SINGULARITY:
@@ -281,5 +290,46 @@ def test_snapshots_after_the_end_are_dropped_with_a_note(in_tmp, capsys):
     argv = ["platoon", str(PATH), "--set=duration=5", "--no-compare", "--no-animation", "-o", "out"]
     assert cli.main(argv) == 0
     assert "dropped" in (in_tmp / "out" / "summary.md").read_text()
-    assert json.loads((in_tmp / "out" / "summary.json").read_text())["notes"] == list(scenario.notes)
+    assert json.loads((in_tmp / "out" / "platoon.json").read_text())["notes"] == list(scenario.notes)
     assert "note: snapshots after the end" in capsys.readouterr().out
+
+
+def test_a_rerun_replaces_the_whole_directory(in_tmp):
+    """With fewer combinations the second time, the first run's logs do not stay behind."""
+    assert cli.main(QUICK) == 0
+    assert len(list((in_tmp / "out").glob("log-*.csv"))) == len(load(CONFLICT).combinations) > 1
+    assert cli.main([*QUICK, "--no-compare"]) == 0
+    slug = load(CONFLICT).combination.slug
+    wanted = [f"log-{slug}.csv", "platoon.json", f"run-{slug}.npz", "summary.csv", "summary.md"]
+    assert sorted(p.name for p in (in_tmp / "out").iterdir()) == wanted
+    assert len(json.loads((in_tmp / "out" / "platoon.json").read_text())["runs"]) == 1
+
+
+def test_a_result_directory_is_refused_before_any_run(in_tmp, capsys):
+    paper = ROOT / "problems" / "milutinovic_lima_2006.yaml"
+    problem = popocp.load(paper, ["discretization.cells=16", "intervals=10", "multistart.shifts=[]"])
+    solved = popocp.solve(problem, "direct")
+    saved = solved.save(in_tmp / "out", figures=False)
+    before = snapshot(saved)
+    assert cli.main(QUICK) == 2
+    captured = capsys.readouterr()
+    assert "popocp: platoon" not in captured.out and captured.err.count("\n") == 1
+    assert "a popocp result (summary.json), not a platoon run (platoon.json), is in the way" in captured.err
+    assert snapshot(saved) == before and popocp.Result.load(saved).J == solved.J
+
+
+@pytest.mark.parametrize(
+    ("error", "code"),
+    [(write_error(Path("run.npz"), OSError(errno.ENOSPC, "No space left on device")), 2), (KeyboardInterrupt(), 130)],
+    ids=["disk full", "ctrl-c"],
+)
+def test_a_run_that_fails_while_writing_leaves_the_old_directory_as_it_was(in_tmp, monkeypatch, error, code):
+    assert cli.main([*QUICK, "--no-compare"]) == 0
+    before = snapshot(in_tmp / "out")
+
+    def fail(run):
+        raise error
+
+    monkeypatch.setattr("popocp.platoon.cli.step_log", fail)  # after summary.csv and summary.md are written
+    assert cli.main([*QUICK, "--set=duration=3"]) == code
+    assert snapshot(in_tmp / "out") == before and sorted(p.name for p in in_tmp.iterdir()) == ["out"]

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import errno
+import hashlib
 import io
 import json
 import os
@@ -9,15 +12,18 @@ import signal
 import time
 import warnings
 import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 import popocp
 from popocp import Result, SpecError, cli
+from popocp.analysis.compare import Comparison
+from popocp.io import write_error, write_npz
 from popocp.spec import limits
 
-from .conftest import PAPER_SPEC
+from .conftest import PAPER_SPEC, snapshot
 
 COARSE = ["discretization.cells=20", "multistart.shifts=[]"]
 
@@ -94,6 +100,60 @@ def test_an_interrupted_save_leaves_nothing(result, tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         result.save(tmp_path / "r", figures=False)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.fixture(scope="module")
+def comparison(result) -> Comparison:
+    return Comparison(popocp.solve(result.problem, "direct"), result)
+
+
+def test_a_comparison_records_the_spec_and_the_hash_of_every_file(comparison, tmp_path):
+    saved = comparison.save(tmp_path / "cmp", figures=False)
+    written = json.loads((saved / "compare.json").read_text())
+    assert written["spec_sha256"] == comparison.direct.problem.sha256 and written["popocp_version"]
+    hashes = {name: hashlib.sha256(data).hexdigest() for name, data in snapshot(saved).items()}
+    assert written["files"] == {name: digest for name, digest in hashes.items() if name != "compare.json"}
+    assert {"direct/summary.json", "indirect/cost_history.csv"} <= set(written["files"])
+    assert Result.load(saved / "direct").J == comparison.direct.J
+    assert Result.load(saved / "indirect").J == comparison.indirect.J
+
+
+def test_a_comparison_replaces_an_old_one_whole(comparison, tmp_path):
+    saved = comparison.save(tmp_path / "cmp", figures=False)
+    (saved / "direct" / "check.json").write_text("{}")  # files of an earlier run, e.g. of popocp check
+    (saved / "notes.txt").write_text("old")
+    comparison.save(saved, figures=False)
+    assert not (saved / "direct" / "check.json").exists() and not (saved / "notes.txt").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cmp"]
+
+
+@pytest.mark.parametrize(
+    "error",
+    [write_error(Path("indirect/density.npz"), OSError(errno.ENOSPC, "No space left on device")), KeyboardInterrupt()],
+    ids=["disk full", "ctrl-c"],
+)
+def test_a_comparison_that_fails_half_way_leaves_the_old_one_as_it_was(comparison, tmp_path, monkeypatch, error):
+    """The indirect result cannot be written: the new direct result is not put next to the old indirect one."""
+    saved = comparison.save(tmp_path / "cmp", figures=False)
+    before = snapshot(saved)
+
+    def fail_for_indirect(path, **arrays):
+        if path.parent.name.startswith(".indirect."):  # the staging directory of indirect/
+            raise error
+        write_npz(path, **arrays)
+
+    monkeypatch.setattr("popocp.optimize.result.write_npz", fail_for_indirect)
+    newer = Comparison(dataclasses.replace(comparison.direct, wall_time_s=1e3), comparison.indirect)
+    with pytest.raises(type(error)):
+        newer.save(saved, figures=False)
+    assert snapshot(saved) == before and sorted(p.name for p in tmp_path.iterdir()) == ["cmp"]
+
+
+def test_a_comparison_refuses_a_result_directory(comparison, saved):
+    before = snapshot(saved)
+    with pytest.raises(SpecError, match=r"a popocp result \(summary.json\), not a comparison \(compare.json\)"):
+        comparison.save(saved, figures=False)
+    assert snapshot(saved) == before
 
 
 @pytest.fixture(scope="module")

@@ -4,10 +4,14 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from popocp import io
+from popocp._version import __version__
+from popocp.io import file_hashes, write_directory, write_json
 from popocp.optimize.registry import METHODS
 from popocp.optimize.result import Result
 from popocp.optimize.solve import solve
@@ -15,6 +19,9 @@ from popocp.spec.problem import Problem
 
 #: Relative J^ε difference below which the two methods count as having found the same optimum.
 SAME_OPTIMUM_RTOL = 1e-3
+
+#: The result directories inside a comparison's directory.
+RESULTS = ("direct", "indirect")
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -64,8 +71,8 @@ class Comparison:
             f"J_fine direct {self.direct.J_fine:.6f}, indirect {self.indirect.J_fine:.6f} ({better} is better)"
         )
 
-    def summary(self) -> dict:
-        """The content of ``compare.json``."""
+    def summary(self) -> dict[str, Any]:
+        """The content of ``compare.json`` but ``files`` (which :meth:`save` adds)."""
         return {
             "direct": self.direct.summary(),
             "indirect": self.indirect.summary(),
@@ -73,7 +80,44 @@ class Comparison:
             "relative_difference_J_eps": self.relative_difference,
             "same_optimum": self.same_optimum,
             "verdict": self.verdict(),
+            "spec": self.direct.problem.source,
+            "spec_sha256": self.direct.problem.sha256,
+            "popocp_version": __version__,
         }
+
+    def save(self, directory: str | Path, figures: bool = True) -> Path:
+        """Write ``compare.json``, ``compare.png`` and the result directories ``direct/`` and ``indirect/``.
+
+        The directory appears complete or not at all (:func:`popocp.io.write_directory`): an error or
+        Ctrl-C while it is written leaves the previous one as it was. An existing comparison is replaced;
+        any other non-empty directory (a result among them) is refused with a :class:`SpecError`.
+        ``compare.json`` records the spec's SHA-256 and, under ``files``, that of every other file, by
+        its path in the directory (``direct/summary.json``, ...).
+
+        Parameters
+        ----------
+        directory
+            Where the comparison goes.
+        figures
+            Also write ``compare.png`` and the figures of both results.
+
+        Returns
+        -------
+        pathlib.Path
+            ``directory``.
+        """
+
+        def write(staging: Path) -> None:
+            for name in RESULTS:
+                getattr(self, name).save(staging / name, figures=figures)
+            if figures:
+                from popocp.plotting.figures import save_figure
+
+                save_figure(self.plot(), staging / "compare.png")
+            write_json(staging / "compare.json", {**self.summary(), "files": _file_hashes(staging)})
+
+        replaceable(Path(directory))
+        return write_directory(Path(directory), "compare.json", write)
 
     def table(self) -> str:
         """Side-by-side table (Markdown)."""
@@ -103,6 +147,34 @@ class Comparison:
         from popocp.plotting.compare import plot_comparison
 
         return plot_comparison(self)
+
+
+def _file_hashes(directory: Path) -> dict[str, str]:
+    """SHA-256 of every file of a comparison's ``directory`` and of its ``direct/`` and ``indirect/``, by path."""
+    hashes = file_hashes(directory)
+    for result in RESULTS:
+        hashes.update({f"{result}/{name}": digest for name, digest in file_hashes(directory / result).items()})
+    return hashes
+
+
+def replaceable(directory: Path) -> bool:
+    """Whether ``directory`` is a comparison to be replaced; refuse anything else but nothing.
+
+    As :func:`popocp.io.replaceable` with ``compare.json``, and for a comparison also its ``direct/`` and
+    ``indirect/`` with ``summary.json``: a read-only one would be left behind, half removed, after the new
+    comparison had been renamed into place. :meth:`Comparison.save` asks this before it writes; the command asks
+    it before the solves too.
+
+    Raises
+    ------
+    SpecError
+        If ``directory``, or a result directory inside a comparison, is in the way or may not be written.
+    """
+    if not io.replaceable(directory, "compare.json"):
+        return False
+    for result in RESULTS:
+        io.replaceable(directory / result, "summary.json")
+    return True
 
 
 def _times(values: list[float]) -> str:

@@ -1,17 +1,22 @@
 """The ``popocp platoon SCENARIO`` verb: run both stages, tabulate, write logs and figures.
 
 For the scenario's own combination and each of its ``compare`` entries it
-writes into the output directory (default ``runs/<scenario name>``), every
-file atomically:
+writes into the output directory (default ``runs/<scenario name>``):
 
-* ``summary.json``, ``summary.csv``, ``summary.md``: one row per combination
-  (steady task errors, collisions, peak speeds, margins, σ_min, damping),
-  followed by notes (e.g. snapshot times after the end, which are dropped);
+* ``platoon.json`` (the scenario, its levels, notes, one row per combination,
+  and the SHA-256 of every other file), ``summary.csv``, ``summary.md``: one
+  row per combination (steady task errors, collisions, peak speeds, margins,
+  σ_min, damping), followed by notes (e.g. snapshot times after the end,
+  which are dropped);
 * ``log-<combination>.csv``: per step and level σ_min, damping, activation
   and task error; ``run-<combination>.npz``: all arrays of the run;
 * ``trajectories.png``, ``task_errors.png``, ``distances.png``,
   ``conditioning.png``, ``speeds.png``, ``tracking.png`` (the scenario's own
   combination) and ``animation.gif``.
+
+The directory is written whole (:func:`popocp.io.write_directory`): it
+replaces an earlier platoon run with everything in it, or is not written at
+all, and a directory of another kind is refused before the runs start.
 
 Exit codes: 0 done, 1 the scenario's own combination diverged (files are
 still written), 2 bad input (one line on stderr, raised as
@@ -24,12 +29,16 @@ import argparse
 import csv
 import io
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 if TYPE_CHECKING:
+    from popocp.platoon.scenario import Scenario
     from popocp.platoon.simulate import Run
+
+#: The file that marks a platoon run's directory (:data:`popocp.io.OUTPUT_KINDS`).
+MARKER = "platoon.json"
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -58,12 +67,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
 def run(args: argparse.Namespace) -> int:
     """Run the ``platoon`` verb (see the module docstring)."""
     from popocp.cli import output_directory
-    from popocp.io import write_atomic, write_json, write_npz
+    from popocp.io import replaceable
     from popocp.platoon.scenario import load
     from popocp.platoon.simulate import simulate
 
     scenario = load(args.scenario, args.settings)
     directory = output_directory(args.output, Path("runs") / scenario.name)
+    replaceable(directory, MARKER)  # a directory in the way fails now, not after the runs
     if not args.no_figures:
         from popocp.plotting.figures import preload
 
@@ -73,37 +83,75 @@ def run(args: argparse.Namespace) -> int:
     for combination in combinations:
         print(f"popocp: platoon {scenario.name}: {combination.label}", flush=True)
         runs.append(simulate(scenario, combination))
-    rows = [r.summary() for r in runs]
-    table = markdown_table(rows)
-    write_json(
-        directory / "summary.json",
-        {
-            "scenario": scenario.name,
-            "source": scenario.source,
-            "duration": scenario.duration,
-            "dt": scenario.dt,
-            "vehicles": scenario.vehicles.count,
-            "kind": scenario.vehicles.kind,
-            "controller": scenario.tracking.controller,
-            "levels": [entry.name for entry in scenario.levels],
-            "notes": list(scenario.notes),
-            "runs": rows,
-        },
-    )
-    write_atomic(directory / "summary.csv", csv_table(rows))
-    notes = "".join(f"\nNote: {note}.\n" for note in scenario.notes)
-    write_atomic(directory / "summary.md", f"# {scenario.name}\n\n{table}\n{notes}")
-    for r in runs:
-        slug = r.references.combination.slug
-        write_atomic(directory / f"log-{slug}.csv", step_log(r))
-        write_npz(directory / f"run-{slug}.npz", **arrays(r))
-    if not args.no_figures:
-        _figures(runs, directory, animation=not args.no_animation)
-    print(table)
+    save(scenario, runs, directory, figures=not args.no_figures, animation=not args.no_animation)
+    print(markdown_table([r.summary() for r in runs]))
     for note in scenario.notes:
         print(f"note: {note}")
     print(f"written to {directory}")
     return 0 if runs[0].references.diverged_at is None else 1
+
+
+def save(scenario: Scenario, runs: list[Run], directory: Path, figures: bool = True, animation: bool = True) -> Path:
+    """Write the output directory of ``runs`` (see the module docstring): all of its files appear at once, or none.
+
+    Parameters
+    ----------
+    scenario
+        The scenario that was run.
+    runs
+        One run per combination, the scenario's own first.
+    directory
+        Where the files go. An earlier platoon run there is replaced with everything in it; any other
+        non-empty directory is refused (:func:`popocp.io.write_directory`).
+    figures, animation
+        Also write the PNG figures, and ``animation.gif`` with them.
+
+    Returns
+    -------
+    pathlib.Path
+        ``directory``.
+
+    Raises
+    ------
+    popocp.errors.SpecError
+        If ``directory`` is in the way or cannot be written.
+    """
+    from popocp.io import file_hashes, write_atomic, write_directory, write_json, write_npz
+
+    rows = [r.summary() for r in runs]
+
+    def write(staging: Path) -> None:
+        write_atomic(staging / "summary.csv", csv_table(rows))
+        notes = "".join(f"\nNote: {note}.\n" for note in scenario.notes)
+        write_atomic(staging / "summary.md", f"# {scenario.name}\n\n{markdown_table(rows)}\n{notes}")
+        for r in runs:
+            slug = r.references.combination.slug
+            write_atomic(staging / f"log-{slug}.csv", step_log(r))
+            write_npz(staging / f"run-{slug}.npz", **arrays(r))
+        if figures:
+            _figures(runs, staging, animation)
+        write_json(staging / MARKER, {**summary(scenario, rows), "files": file_hashes(staging)})
+
+    return write_directory(directory, MARKER, write)
+
+
+def summary(scenario: Scenario, rows: list[dict]) -> dict[str, Any]:
+    """The content of ``platoon.json`` but ``files``: the scenario and one row per combination."""
+    from popocp._version import __version__
+
+    return {
+        "scenario": scenario.name,
+        "source": scenario.source,
+        "duration": scenario.duration,
+        "dt": scenario.dt,
+        "vehicles": scenario.vehicles.count,
+        "kind": scenario.vehicles.kind,
+        "controller": scenario.tracking.controller,
+        "levels": [entry.name for entry in scenario.levels],
+        "notes": list(scenario.notes),
+        "runs": rows,
+        "popocp_version": __version__,
+    }
 
 
 def _figures(runs: list[Run], directory: Path, animation: bool) -> None:
