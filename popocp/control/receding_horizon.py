@@ -365,7 +365,7 @@ def closed_loop(
     >>> study.runs["closed_loop"].J                                                       # doctest: +SKIP
     """
     clock = time.perf_counter()
-    spec = {  # the schema takes 100.0 for an integer, as the spec's other counts do: a whole number
+    spec: dict[str, Any] = {  # the schema takes 100.0 for an integer, as the spec's other counts do: a whole number
         key: int(value) if isinstance(value, float) and value.is_integer() else value
         for key, value in {**section_defaults("popocp.spec", "closed_loop"), **problem.closed_loop}.items()
     }
@@ -752,9 +752,15 @@ def check_settings(
             ("horizon",),
             "a stationary design has no horizon to re-plan over; give a finite horizon for a closed loop",
         )
-    for name, value in (("robots", robots), ("replicas", replicas), ("replan_every", replan_every), ("seed", seed)):
-        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-            raise SpecError(f"must be a whole number (got {value!r})", source="closed loop", path=name)
+    counts: tuple[tuple[str, object], ...] = (
+        ("robots", robots),
+        ("replicas", replicas),
+        ("replan_every", replan_every),
+        ("seed", seed),
+    )
+    for name, count in counts:
+        if isinstance(count, bool) or not isinstance(count, numbers.Integral):
+            raise SpecError(f"must be a whole number (got {count!r})", source="closed loop", path=name)
     if not isinstance(estimate, bool):
         raise SpecError(f"must be true or false (got {estimate!r})", source="closed loop", path="estimate")
     checks = [
