@@ -11,7 +11,7 @@ import pytest
 
 import popocp
 
-from .conftest import ROOT
+from .conftest import PAPER_SPEC as PAPER, ROOT
 
 
 def type_checking_imports() -> dict[str, str]:
@@ -75,3 +75,21 @@ def test_the_section_parser():
     found = sections(doc)
     assert set(found) == {"Parameters", "Returns"}
     assert re.findall(r"^(\w+(?:, \w+)*)(?: :.*)?$", found["Parameters"], flags=re.MULTILINE) == ["x, y", "z"]
+
+
+@pytest.mark.parametrize("cells", [0, -1, True, 2.5, "16", [16, 16]])
+def test_a_grid_of_other_cells_must_be_whole_positive_counts_per_axis(cells):
+    """evaluate(cells=0) divided by zero; check with cells=-1 raised an IndexError."""
+    problem = popocp.load(PAPER, ["discretization.cells=16", "intervals=10", "multistart.shifts=[]"])
+    with pytest.raises(ValueError, match="cells must be 1 whole number"):
+        popocp.evaluate(problem, problem.default_guess(), cells=cells)
+
+
+@pytest.mark.parametrize("workers", ["2", 1.5, True])
+def test_workers_of_the_wrong_type_are_one_line(workers):
+    from popocp.studies.executor import check_workers
+
+    with pytest.raises(popocp.SpecError, match="--workers must be a whole number"):
+        check_workers(workers, None)
+    with pytest.raises(popocp.SpecError, match="--scheduler must be an address"):
+        check_workers(None, 5)

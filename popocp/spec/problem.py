@@ -335,10 +335,13 @@ class Problem:
         Raises
         ------
         ValueError
-            For more than :data:`~popocp.spec.limits.MAX_CELLS` cells (the spec's own grids are checked when it is
-            built).
+            For a count that is not a whole number of at least 1, for another number of counts than axes, or
+            for more than :data:`~popocp.spec.limits.MAX_CELLS` cells (the spec's own grids are checked when it
+            is built).
         """
         shape = self.discretization.shape if cells is None else _shape(cells, self.dimension)
+        if len(shape) != self.dimension or not all(type(n) is int and n >= 1 for n in shape):
+            raise ValueError(f"cells must be {self.dimension} whole number(s) of at least 1 (got {cells!r})")
         if math.prod(shape) > limits.MAX_CELLS:
             raise ValueError(f"{grid_label(shape)} cells, above {limits.MAX_CELLS:,} (the limit)")
         axes = [Grid(low, high, n) for (low, high), n in zip(self.domain, shape)]
@@ -530,8 +533,13 @@ def grid_label(shape: tuple[int, ...]) -> str:
     return "×".join(map(str, shape))
 
 
-def _shape(cells: int | Iterable[int], dimension: int) -> tuple[int, ...]:
-    return (int(cells),) * dimension if isinstance(cells, (int, np.integer)) else tuple(int(n) for n in cells)
+def _shape(cells: Any, dimension: int) -> tuple[Any, ...]:
+    """``cells`` per axis: an integer for every axis, or one per axis (checked by :meth:`Problem.grid`)."""
+    if isinstance(cells, (int, np.integer)) and not isinstance(cells, bool):
+        return (int(cells),) * dimension
+    if isinstance(cells, Iterable) and not isinstance(cells, (str, bytes)):
+        return tuple(int(n) if isinstance(n, (int, np.integer)) and not isinstance(n, bool) else n for n in cells)
+    return (cells,)
 
 
 def load(path: str | Path, settings: Mapping[str, Any] | Iterable[str] = ()) -> Problem:

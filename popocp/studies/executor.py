@@ -58,6 +58,7 @@ import heapq
 import importlib.util
 import logging
 import multiprocessing
+import numbers
 import os
 import signal
 import sys
@@ -213,6 +214,12 @@ def check_workers(workers: int | None, scheduler: str | None, source: str = "com
         For both given, a count outside 1 … :data:`MAX_WORKERS`, an empty address, or more than one worker
         (or a scheduler) without Dask installed, whose message says how to install it.
     """
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, numbers.Integral)):
+        raise SpecError(f"--workers must be a whole number (got {workers!r})", source=source)
+    if scheduler is not None and not isinstance(scheduler, str):
+        raise SpecError(
+            f"--scheduler must be an address such as tcp://127.0.0.1:8786 (got {scheduler!r})", source=source
+        )
     if workers is not None and scheduler is not None:
         raise SpecError("give --workers or --scheduler, not both", source=source)
     if scheduler is not None:
