@@ -92,3 +92,10 @@ def test_cli_simulate_writes_json_and_figure(tmp_path, paper_optimum):
     assert summary["robots"] == 5000 and len(summary["snapshots"]) == 5
     assert (directory / "simulate.png").exists()
     assert main(["simulate", str(directory), "--robots", "0"]) == 2
+
+
+@pytest.mark.parametrize("keywords", [{"robots": 1.5}, {"robots": "100"}, {"seed": 0.5}, {"robots": True}])
+def test_robots_and_seed_of_the_wrong_type_are_refused(keywords):
+    problem = two_state_problem(cells=10, intervals=4)
+    with pytest.raises(TypeError, match="must be a whole number"):
+        popocp.simulate(problem, problem.default_guess(), **keywords)

@@ -307,3 +307,15 @@ def test_speeds_fitted_on_a_ring_are_the_true_ones():
     study = popocp.closed_loop(problem, robots=2000, replicas=1, estimate=True, observe="positions", replan_every=2)
     fitted = study.summary()["closed_loop_estimated"]["speed_scale_replica_0"]
     assert fitted["left"] == pytest.approx(1.0, abs=0.05) and fitted["right"] == pytest.approx(1.0, abs=0.05)
+
+
+def test_disturbances_and_plan_of_the_wrong_kind_are_one_line(small):
+    problem, plan = small
+    with pytest.raises(SpecError, match="disturbances: give KEY=VALUE strings"):
+        popocp.closed_loop(problem, plan=plan, disturbances=[1, 2])
+    longer = popocp.solve(problem.with_settings({"intervals": 20}), "indirect")
+    with pytest.raises(SpecError, match=r"plan: must be a Result of this problem, with controls of shape \(10, 2\)"):
+        popocp.closed_loop(problem, plan=longer)
+    none = popocp.closed_loop(problem, plan=plan, robots=200, replicas=1, disturbances=None)
+    one = popocp.closed_loop(problem, plan=plan, robots=200, replicas=1, disturbances="failure_rate=0.2")
+    assert none.disturbances == Disturbances.none(problem) and one.disturbances.failure_rate == 0.2

@@ -77,6 +77,7 @@ from __future__ import annotations
 
 import functools
 import math
+import numbers
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -1004,6 +1005,9 @@ def check_arguments(
 
     Raises
     ------
+    TypeError
+        For ``robots`` or ``chunk`` that is not a whole number, or a ``seed`` that is neither one nor a
+        :class:`numpy.random.SeedSequence`.
     ValueError
         For a stationary design, for ``chunk`` outside 1 … :data:`~popocp.spec.limits.MAX_ROBOTS`, ``robots``
         outside 1 … :data:`~popocp.spec.limits.MAX_SPLIT_ROBOTS` or in more than
@@ -1018,6 +1022,13 @@ def check_arguments(
             "horizon: stationary has no horizon to simulate (its density is the long-run one); set a "
             "finite horizon of many relaxation times with the constant controls to watch the robots"
         )
+    for name, count in (("robots", robots), ("the chunk", chunk)):
+        if isinstance(count, bool) or not isinstance(count, numbers.Integral):
+            raise TypeError(f"{name} must be a whole number (got {count!r})")
+    if not isinstance(seed, np.random.SeedSequence) and (
+        isinstance(seed, bool) or not isinstance(seed, numbers.Integral)
+    ):
+        raise TypeError(f"the seed must be a whole number or a numpy SeedSequence (got {seed!r})")
     if not 1 <= chunk <= MAX_ROBOTS:
         raise ValueError(f"the chunk must be from 1 to {MAX_ROBOTS:,} robots (got {chunk})")
     if not 1 <= robots <= MAX_SPLIT_ROBOTS:

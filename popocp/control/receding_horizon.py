@@ -290,7 +290,7 @@ def closed_loop(
     replicas: int | None = None,
     seed: int | None = None,
     replan_every: int | None = None,
-    disturbances: Disturbances | Mapping[str, Any] | Iterable[str] = (),
+    disturbances: Disturbances | Mapping[str, Any] | Iterable[str] | str | None = (),
     observe: str | None = None,
     estimate: bool | None = None,
     method: str = "direct",
@@ -375,6 +375,17 @@ def closed_loop(
     replan_every = spec["replan_every"] if replan_every is None else replan_every
     observe = spec["observe"] if observe is None else observe
     estimate = spec["estimate"] if estimate is None else estimate
+    if disturbances is None or isinstance(disturbances, str):  # none, or one KEY=VALUE
+        disturbances = () if disturbances is None else (disturbances,)
+    if not isinstance(disturbances, (Disturbances, Mapping)):
+        items = list(disturbances) if isinstance(disturbances, Iterable) else None
+        if items is None or not all(isinstance(item, str) for item in items):
+            raise SpecError(
+                f"give KEY=VALUE strings, a mapping or a Disturbances (got {disturbances!r})",
+                source="closed loop",
+                path="disturbances",
+            )
+        disturbances = items
     if not isinstance(disturbances, Disturbances):
         pairs = [f"{k}={v}" for k, v in _flat(spec.get("disturbances", {}))]
         pairs += (
@@ -391,6 +402,14 @@ def closed_loop(
         raise SpecError(str(error), source="closed loop", path="dt") from None
     if plan is None:
         plan = solve(problem, method, announce=announce)
+    elif not isinstance(plan, Result) or plan.controls.shape != (problem.intervals, len(problem.controls)):
+        shape = getattr(getattr(plan, "controls", None), "shape", None)
+        raise SpecError(
+            f"must be a Result of this problem, with controls of shape {(problem.intervals, len(problem.controls))} "
+            f"(got {type(plan).__name__}{'' if shape is None else f' with {shape}'})",
+            source="closed loop",
+            path="plan",
+        )
     true = true_problem(problem, disturbances)
     open_exact = perfect = None
     if true is not None:
