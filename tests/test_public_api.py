@@ -93,3 +93,24 @@ def test_workers_of_the_wrong_type_are_one_line(workers):
         check_workers(workers, None)
     with pytest.raises(popocp.SpecError, match="--scheduler must be an address"):
         check_workers(None, 5)
+
+
+@pytest.mark.parametrize(
+    "settings, message",
+    [
+        ({5: 1}, "a setting's key must be a string"),
+        ({"epsilon": 1e-3j}, "epsilon: the value must be a number, string, boolean, list or mapping"),
+        ([5], "a setting must be a KEY=VALUE string"),
+        ("epsilon=1", "give a list of KEY=VALUE strings or a mapping, not one string"),
+    ],
+)
+def test_settings_of_the_wrong_kind_are_one_line(settings, message):
+    with pytest.raises(popocp.SpecError, match=message):
+        popocp.load(PAPER, settings)
+
+
+def test_numpy_numbers_in_settings_count_as_numbers():
+    import numpy as np
+
+    problem = popocp.load(PAPER, {"discretization.cells": np.int64(50), "intervals": np.int32(20)})
+    assert (problem.discretization.cells, problem.intervals) == (50, 20)

@@ -134,8 +134,17 @@ def apply_overrides(data: dict[str, Any], overrides: Mapping[str, Any] | Iterabl
         For a key that cannot be parsed or names no item, or a value that is not valid YAML.
     """
     data = copy.deepcopy(data)  # YAML data may hold dates etc. that JSON cannot
+    if isinstance(overrides, str):
+        raise SpecError(
+            f"give a list of KEY=VALUE strings or a mapping, not one string ({quote(overrides)})", source="--set"
+        )
     items = overrides.items() if isinstance(overrides, Mapping) else (_split_override(o) for o in overrides)
-    for key, value in items:
+    for key, given in items:
+        if not isinstance(key, str):
+            raise SpecError(
+                f"a setting's key must be a string such as discretization.cells (got {key!r})", source="--set"
+            )
+        value = _plain(given, key)
         tokens = [int(index) if index else name for name, index in _OVERRIDE_TOKEN.findall(key)]
         if not tokens or format_path(tokens) != key.replace(" ", ""):
             raise SpecError(
@@ -157,7 +166,25 @@ def apply_overrides(data: dict[str, Any], overrides: Mapping[str, Any] | Iterabl
     return data
 
 
+def _plain(value: Any, key: str) -> Any:
+    """``value`` as YAML would give it: numbers, strings, booleans, None, lists and mappings of them (a numpy
+    scalar becomes its Python number); anything else is refused."""
+    if type(value).__module__ == "numpy" and hasattr(value, "item"):
+        value = value.item()
+    if isinstance(value, Mapping):
+        return {k: _plain(v, key) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v, key) for v in value]
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    raise SpecError(
+        f"the value must be a number, string, boolean, list or mapping (got {value!r})", source="--set", path=key
+    )
+
+
 def _split_override(text: str) -> tuple[str, Any]:
+    if not isinstance(text, str):
+        raise SpecError(f"a setting must be a KEY=VALUE string (got {text!r})", source="--set")
     key, sep, value = text.partition("=")
     if not sep:
         raise SpecError(f"setting {quote(text)} has no '=' (expected key.path=value)", source="--set")
