@@ -793,3 +793,17 @@ def test_the_sweep_figure_keeps_slanted_names_inside_and_has_no_switch_panels_fo
     figure = stationary.plot()
     assert len(figure.axes) == 1  # J only: a stationary design has no switching times
     plt.close(figure)
+
+
+def test_the_python_api_refuses_arguments_of_the_wrong_kind_before_anything_is_written(tmp_path):
+    problem = popocp.load(PAPER_SPEC, SMALL[1::2])
+    for call, message in (
+        (lambda: popocp.sweep(problem, [5], tmp_path / "x"), "give a list of KEY=VALUES strings"),
+        (lambda: popocp.sweep(problem, "epsilon=1,2", tmp_path / "x"), "give a list of KEY=VALUES strings"),
+        (lambda: popocp.sweep(str(PAPER_SPEC), ["epsilon=1,2"], tmp_path / "x"), "must be a Problem"),
+        (lambda: popocp.sweep(problem, ["epsilon=1,2"], tmp_path / "x", robots=2.5), "--robots must be a whole"),
+        (lambda: popocp.sweep(problem, ["epsilon=1,2"], ""), "the output directory name is empty"),
+    ):
+        with pytest.raises(SpecError, match=message):
+            call()
+    assert not (tmp_path / "x").exists()

@@ -36,6 +36,7 @@ import functools
 import io
 import json
 import math
+import numbers
 import shutil
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -59,14 +60,13 @@ from popocp.io import (
     write_json,
 )
 from popocp.spec.limits import MAX_ROBOTS
+from popocp.spec.problem import Problem
 from popocp.studies.cases import Case, Variation, build_cases, combine
 from popocp.studies.executor import Executor, TaskError
 from popocp.studies.tasks import CasePlan, Task, case_row
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
-
-    from popocp.spec.problem import Problem
 
 #: The columns of ``sweep.csv`` after the varied keys (``switches.<control>`` follow, then the robots' columns).
 COLUMNS = ("case", "id", "status", "success", "J", "J_eps", "J_fine", "iterations", "wall_time_s")
@@ -290,6 +290,15 @@ def prepare(
     from popocp.optimize.registry import METHODS
     from popocp.studies.cases import parse_variation
 
+    if not isinstance(problem, Problem):
+        raise SpecError(
+            f"the base problem must be a Problem from popocp.load (got {type(problem).__name__})", source="sweep"
+        )
+    if isinstance(vary, str) or not all(isinstance(text, str) for text in vary):
+        raise SpecError(f"give a list of KEY=VALUES strings (got {vary!r})", source="--vary")
+    for name, count in (("--robots", robots), ("--seed", seed)):
+        if isinstance(count, bool) or not isinstance(count, numbers.Integral):
+            raise SpecError(f"{name} must be a whole number (got {count!r})", source="command line")
     if method not in METHODS:
         raise SpecError(f"unknown method {method!r} (allowed: {', '.join(METHODS)})", source="--method")
     if not (robots == 0 or 2 <= robots <= MAX_ROBOTS):
@@ -350,6 +359,8 @@ def run(
         holds every finished case; the cases' directories stay.
     """
     clock = time.perf_counter()
+    if not str(directory).strip():  # Path("") is the current directory
+        raise SpecError("the output directory name is empty (give a directory, e.g. runs/mine)", source="sweep")
     directory = Path(directory)
     _claim(directory, resume)
     todo = []
