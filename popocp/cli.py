@@ -404,11 +404,17 @@ def _check(args) -> int:
             source="command line",
         )
     report = check(problem, controls, multipliers, source, CheckOptions(cells=args.cells))
-    write_json(directory / "check.json", report.summary())
+    write_json(directory / "check.json", {**report.summary(), **_provenance(problem, args)})
     save_figure(report.plot(), directory / "check.png")
     print(report.text())
     print(f"written to {directory}")
     return 0 if report.ok else 1
+
+
+def _provenance(problem, args) -> dict:
+    """What ``check.json`` and ``simulate.json`` were made of: the effective spec's hash and the ``--set`` given,
+    so that a file written beside a result from a changed problem says so (its hash differs from summary.json's)."""
+    return {"spec_sha256": problem.sha256, "settings": list(args.settings)}
 
 
 def _check_parallel(args) -> None:
@@ -444,7 +450,7 @@ def _simulate(args) -> int:
         dashboard=args.dashboard,
         announce=_announce,
     )
-    write_json(directory / "simulate.json", run.summary())
+    write_json(directory / "simulate.json", {**run.summary(), **_provenance(problem, args)})
     save_figure(run.plot(), directory / "simulate.png")
     print(run.text())
     print(f"written to {directory}")

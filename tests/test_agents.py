@@ -91,7 +91,13 @@ def test_cli_simulate_writes_json_and_figure(tmp_path, paper_optimum):
     summary = json.loads((directory / "simulate.json").read_text())
     assert summary["robots"] == 5000 and len(summary["snapshots"]) == 5
     assert (directory / "simulate.png").exists()
+    spec = json.loads((directory / "summary.json").read_text())["spec_sha256"]
+    assert summary["spec_sha256"] == spec and summary["settings"] == []
     assert main(["simulate", str(directory), "--robots", "0"]) == 2
+    # with --set, the problem simulated is not the result's, and simulate.json says which it was
+    assert main(["simulate", str(directory), "--robots", "1000", "--set", "parameters.k1=0.3"]) == 0
+    changed = json.loads((directory / "simulate.json").read_text())
+    assert changed["settings"] == ["parameters.k1=0.3"] and changed["spec_sha256"] != spec
 
 
 @pytest.mark.parametrize("keywords", [{"robots": 1.5}, {"robots": "100"}, {"seed": 0.5}, {"robots": True}])

@@ -116,6 +116,8 @@ def test_cli_check_exit_codes_and_files(tmp_path, paper_optimum):
     assert main(["check", str(directory)]) == 0
     summary = json.loads((directory / "check.json").read_text())
     assert summary["ok"] and (directory / "check.png").exists()
+    assert summary["spec_sha256"] == json.loads((directory / "summary.json").read_text())["spec_sha256"]
+    assert summary["settings"] == []
     problem = paper_optimum.problem
     csv = tmp_path / "guess.csv"
     write_controls_csv(csv, problem.control_names, problem.horizon, problem.default_guess())
