@@ -807,3 +807,13 @@ def test_the_python_api_refuses_arguments_of_the_wrong_kind_before_anything_is_w
         with pytest.raises(SpecError, match=message):
             call()
     assert not (tmp_path / "x").exists()
+
+
+def test_robots_of_a_sweep_that_need_a_time_step_are_refused_with_what_to_do(capsys, tmp_path):
+    """A sweep has no --dt: the message said to give --dt."""
+    spec = ROOT / "problems" / "arena_walls.yaml"
+    arguments = ["sweep", str(spec), "--set", "discretization.cells=8", "--set", "intervals=4", "--robots", "100"]
+    code = main([*arguments, "--workers", "1", "--vary", "epsilon=1e-3,1e-2", "-o", str(tmp_path / "x")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "which a sweep does not take; run popocp simulate --dt" in err[0]
+    assert not (tmp_path / "x").exists()

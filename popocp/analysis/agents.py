@@ -998,6 +998,11 @@ class _TermEstimates:
         return tuple(rows)
 
 
+class TimeStepNeeded(ValueError):
+    """The robots need a time step ``dt`` (a velocity varies in space or a state diffuses), and none was given
+    or it is not a positive number."""
+
+
 def check_arguments(
     problem: Problem, robots: int, seed: int | np.random.SeedSequence, dt: float | None, chunk: int = CHUNK_ROBOTS
 ) -> None:
@@ -1054,7 +1059,7 @@ def _check_step(problem: Problem, dt: float | None, robots: int) -> None:
     else:
         return
     if dt is None or not (math.isfinite(dt) and dt > 0):
-        raise ValueError(f"{need} with dt > 0 (--dt; {'none given' if dt is None else f'got {dt}'})")
+        raise TimeStepNeeded(f"{need} with dt > 0 (--dt; {'none given' if dt is None else f'got {dt}'})")
     steps = problem.intervals * math.ceil(min(problem.interval / dt, 1e300))
     if steps > MAX_RK4_STEPS or steps * robots > MAX_ROBOT_STEPS:
         raise ValueError(

@@ -310,11 +310,17 @@ def prepare(
     sweep = Sweep(variations, [], method, robots, seed, figures, zipped)
     sweep.cases = build_cases(problem, settings, sweep.run_settings)
     if robots:
-        from popocp.analysis.agents import check_arguments
+        from popocp.analysis.agents import TimeStepNeeded, check_arguments
 
         for case in sweep.cases:
             try:
                 check_arguments(case.problem, robots, seed, None)
+            except TimeStepNeeded:  # a sweep has no option for the robots' time step
+                raise SpecError(
+                    f"{case.label}: its robots need a time step (its velocities vary in space or a state "
+                    "diffuses), which a sweep does not take; run popocp simulate --dt on its result instead",
+                    source="--robots",
+                ) from None
             except ValueError as error:
                 raise SpecError(f"{case.label}: {error}", source="--robots") from None
     return sweep
