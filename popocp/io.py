@@ -44,6 +44,8 @@ def read_bounded(path: str | Path, limit: int, what: str) -> bytes:
             if not stat.S_ISREG(os.fstat(handle.fileno()).st_mode):
                 raise SpecError(f"cannot read {what}: not a regular file", source=source)
             data = handle.read(limit + 1)
+    except SpecError:  # not a regular file (a ValueError, which the next clause would wrap again)
+        raise
     except (OSError, ValueError) as error:  # ValueError: a NUL in the path
         raise SpecError(f"cannot read {what}: {read_error(error)}", source=source) from None
     if len(data) > limit:

@@ -542,8 +542,9 @@ def test_a_fifo_is_not_read_and_does_not_block(tmp_path):
     from popocp.io import read_bounded
 
     os.mkfifo(tmp_path / "summary.json")
-    with pytest.raises(SpecError, match="not a regular file"):
+    with pytest.raises(SpecError) as caught:
         read_bounded(tmp_path / "summary.json", 1000, "summary")
+    assert str(caught.value) == f"{tmp_path / 'summary.json'}: cannot read summary: not a regular file"  # once
 
 
 def test_a_read_only_result_in_the_way_is_refused_before_any_solve(capsys, tmp_path, monkeypatch):
