@@ -228,6 +228,11 @@ def test_positions_refused_where_states_move_alike(tmp_path):
     problem = two_state_problem(va=0.0, vb=0.0)
     with pytest.raises(SpecError, match="move alike"):
         popocp.closed_loop(problem, robots=10, observe="positions")
+    with pytest.raises(
+        SpecError,
+        match=r"move alike, so their robots cannot be told apart from positions \(--estimate\); leave out --estimate",
+    ):
+        popocp.closed_loop(problem, robots=10, estimate=True)
 
 
 def test_cli_writes_the_study(tmp_path, capsys):

@@ -39,18 +39,19 @@ DISTINGUISHABLE = 1e-3
 SPEED_SCALE_BOUNDS = (0.1, 10.0)
 
 
-def check_states_distinguishable(problem: Problem) -> None:
-    """Refuse ``observe="positions"`` for a problem in which two states move alike (or a velocity varies in space).
+def check_states_distinguishable(problem: Problem, option: str = "--observe positions") -> None:
+    """Refuse ``observe="positions"`` or the speed fit (``option``: ``--estimate``) for a problem in which two
+    states move alike or a velocity varies in space.
 
     Raises
     ------
     SpecError
-        Naming the two states.
+        Naming the option, and the two states.
     """
+    remedy = "use --observe full" if option.startswith("--observe") else f"leave out {option}"
     if not all(component.is_constant() for s in problem.states for component in s.velocity):
         raise SpecError(
-            "--observe positions needs constant velocities (the states are inferred from "
-            "displacements); use --observe full",
+            f"{option} needs constant velocities (it works from the robots' displacements); {remedy}",
             source=problem.source,
             path="states",
         )
@@ -61,7 +62,7 @@ def check_states_distinguishable(problem: Problem) -> None:
             if np.max(np.abs(velocities[i] - velocities[j])) < DISTINGUISHABLE * scale:
                 raise SpecError(
                     f"states {problem.states[j].name!r} and {problem.states[i].name!r} move alike, so "
-                    f"their robots cannot be told apart from positions; use --observe full",
+                    f"their robots cannot be told apart from positions ({option}); {remedy}",
                     source=problem.source,
                     path="states",
                 )

@@ -804,4 +804,4 @@ def check_settings(
         if not ok:
             raise SpecError(f"must be {allowed} (got {value!r})", source="closed loop", path=name)
     if observe == "positions" or estimate:
-        check_states_distinguishable(problem)
+        check_states_distinguishable(problem, "--observe positions" if observe == "positions" else "--estimate")
