@@ -217,6 +217,10 @@ BAD = {
         lambda d: d.update(objective={"running": {"target": {"density": 1, "states": ["stop", "stop"]}}}),
         "objective.running.target.states[1]: state 'stop' is listed twice",
     ),
+    "a target of huge scale": (
+        lambda d: d.update(objective={"terminal": {"target": {"density": 1, "scale": 1e300}}}),
+        "objective.terminal.target.scale: 1e+300 is greater than the maximum of 1e+100",
+    ),
     "unknown state in weight": (
         lambda d: d.update(objective={"running": {"weight": {"parked": 1}}}),
         "unknown state 'parked'",
