@@ -324,3 +324,21 @@ def test_disturbances_and_plan_of_the_wrong_kind_are_one_line(small):
     none = popocp.closed_loop(problem, plan=plan, robots=200, replicas=1, disturbances=None)
     one = popocp.closed_loop(problem, plan=plan, robots=200, replicas=1, disturbances="failure_rate=0.2")
     assert none.disturbances == Disturbances.none(problem) and one.disturbances.failure_rate == 0.2
+
+
+def test_no_more_local_workers_than_replicas_are_started(small, monkeypatch):
+    """--workers 4 with one replica started four worker processes, three of them idle."""
+    from popocp.control import receding_horizon
+
+    problem, plan = small
+    asked = []
+
+    class Recording(receding_horizon.Executor):
+        def __init__(self, workers, *arguments, **keywords):
+            asked.append(workers)
+            super().__init__(1, *arguments, **keywords)  # run here: the count asked for is what is tested
+
+    monkeypatch.setattr(receding_horizon, "Executor", Recording)
+    popocp.closed_loop(problem, plan=plan, robots=200, replicas=1, workers=4)
+    popocp.closed_loop(problem, plan=plan, robots=200, replicas=3, workers=2)
+    assert asked == [1, 2]

@@ -396,6 +396,8 @@ def simulate(
         from popocp.studies.executor import Executor, check_workers
 
         workers = check_workers(1 if workers is None and scheduler is None else workers, scheduler, source="simulate")
+        if workers is not None:  # a local worker per chunk at most
+            workers = min(workers, len(sizes))
     motion = robot_motion(problem, dt, robots)
     edges = _bin_edges(problem, bins)
     if len(sizes) == 1:

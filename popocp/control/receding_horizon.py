@@ -337,11 +337,11 @@ def closed_loop(
         finishes (on Dask), and with the dashboard's link.
     workers, scheduler
         Where the replicas run (:class:`~popocp.studies.executor.Executor`), one task per replica: ``workers``
-        local Dask worker processes of one thread each, or an existing Dask scheduler's address. Default: this
-        process, one replica after the other (``workers=1``). A task receives plain data only (the spec, the
-        first plan's controls, the disturbances, the replica's :class:`numpy.random.SeedSequence`) and rebuilds
-        the problem and the robots' motion itself; the results are put back in replica order, so every number
-        is the same whatever the workers.
+        local Dask worker processes of one thread each (no more than the replicas), or an existing Dask
+        scheduler's address. Default: this process, one replica after the other (``workers=1``). A task
+        receives plain data only (the spec, the first plan's controls, the disturbances, the replica's
+        :class:`numpy.random.SeedSequence`) and rebuilds the problem and the robots' motion itself; the results
+        are put back in replica order, so every number is the same whatever the workers.
     dashboard
         Whether a local cluster serves Dask's dashboard (on 127.0.0.1 only).
 
@@ -394,6 +394,8 @@ def closed_loop(
         disturbances = parse_disturbances(problem, pairs)
     check_settings(problem, robots, replicas, replan_every, seed, observe, estimate)
     workers = check_workers(1 if workers is None and scheduler is None else workers, scheduler, source="closed loop")
+    if workers is not None:  # a local worker per replica at most: the others would have nothing to do
+        workers = min(workers, replicas)
     executor = Executor(workers, scheduler, announce=announce, dashboard=dashboard)
     moving = robots * replicas * (3 if estimate else 2)  # every policy's robots, for the limits
     try:
