@@ -286,13 +286,6 @@ def test_bad_velocity_expression_names_parameter_list(tmp_path):
     assert "unknown name 'k3'" in error.reason and "k1" in error.reason
 
 
-def test_parameter_clashing_with_variable(tmp_path):
-    path = mutated(tmp_path, lambda d: d["parameters"].update(x=1.0))
-    error = load_error(path)
-    assert error.path.startswith("states[")
-    assert "both a variable and a parameter" in error.reason
-
-
 # --------------------------------------------------------------------------- meaning (build_problem)
 
 
@@ -403,6 +396,14 @@ def test_a_shift_must_be_less_than_the_intervals(tmp_path, shift):
     path = mutated(tmp_path, lambda d: d["multistart"].update(shifts=[-3, shift]))
     error = load_error(path)
     assert error.path == "multistart.shifts[1]" and "from -99 to 99" in error.reason
+
+
+@pytest.mark.parametrize("name", ["x", "y", "pi", "e"])
+def test_a_parameter_cannot_take_the_name_of_a_coordinate_or_a_constant(tmp_path, name):
+    """It was blamed on the first expression compiled (states[0].velocity)."""
+    path = mutated(tmp_path, lambda d: d["parameters"].update({name: 1}))
+    error = load_error(path)
+    assert error.path == f"parameters.{name}" and "choose another name for the parameter" in error.reason
 
 
 def test_duplicate_state_names(tmp_path):

@@ -31,6 +31,9 @@ _Fn = Callable[[_Env], np.ndarray | np.float64]
 
 _CONSTANTS = {"pi": np.pi, "e": np.e}
 
+#: The constants an expression knows by name (no parameter or variable may take them).
+CONSTANT_NAMES = tuple(_CONSTANTS)
+
 _FUNCTIONS: dict[str, tuple[Callable[..., np.ndarray], int]] = {
     "exp": (np.exp, 1),
     "log": (np.log, 1),

@@ -57,7 +57,7 @@ from popocp.optimize.objective import (
 )
 from popocp.optimize.registry import NLP_SOLVERS, TRANSCRIPTIONS
 from popocp.spec import limits
-from popocp.spec.expressions import Expression, ExpressionError, parse_expression
+from popocp.spec.expressions import CONSTANT_NAMES, Expression, ExpressionError, parse_expression
 from popocp.spec.loading import Path_, apply_overrides
 from popocp.spec.validation import Fail, failure, package_schema, read_input, validate
 
@@ -601,6 +601,10 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[Path_, int] 
     _check_counts(merged, fail)
 
     parameters = merged.get("parameters", {})
+    for name in parameters:
+        if name in AXES or name in CONSTANT_NAMES:
+            kind = "a coordinate of the domain" if name in AXES else "a constant of the expressions"
+            raise fail(("parameters", name), f"{name!r} is {kind}; choose another name for the parameter")
     domain = []
     for axis in AXES:
         if axis not in merged["domain"]:
