@@ -17,6 +17,7 @@ import sys
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
+from typing import NoReturn
 
 from popocp._version import __version__
 from popocp.errors import SpecError, quote
@@ -25,10 +26,16 @@ from popocp.spec.limits import MAX_ANIMATION_FRAMES
 from popocp.spec.validation import section_defaults
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """An :class:`argparse.ArgumentParser` whose usage errors are one line, as every other error of popocp is:
+    ``popocp solve: error: <what> (see popocp solve --help)``, exit code 2. Its subcommands' parsers are too."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="popocp", description="Optimal control of robot populations via their density PDE."
-    )
+    parser = OneLineParser(prog="popocp", description="Optimal control of robot populations via their density PDE.")
     parser.add_argument("--version", action="version", version=f"popocp {__version__}")
     commands = parser.add_subparsers(dest="command", required=True)
 

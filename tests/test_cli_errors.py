@@ -587,3 +587,21 @@ def test_a_comparison_with_a_read_only_result_in_it_is_refused_before_any_solve(
         "indirect",
         "indirect/summary.json",
     ]
+
+
+@pytest.mark.parametrize(
+    "arguments, needle",
+    [
+        (["convergence", PAPER, "--schemes"], "popocp convergence: error: argument --schemes: expected at least one"),
+        (["nonsense"], "popocp: error: argument command: invalid choice: 'nonsense'"),
+        (["solve"], "popocp solve: error: the following arguments are required: spec"),
+        (["solve", PAPER, "--cells", "3"], "popocp: error: unrecognized arguments: --cells 3"),
+    ],
+)
+def test_usage_errors_are_one_line_with_where_to_look(capsys, arguments, needle):
+    """argparse printed its usage block before the error."""
+    with pytest.raises(SystemExit) as done:
+        cli.main([str(a) for a in arguments])
+    err = capsys.readouterr().err
+    assert done.value.code == 2 and len(err.splitlines()) == 1 and err.startswith(needle)
+    assert err.rstrip().endswith("--help)")

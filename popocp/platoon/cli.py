@@ -41,7 +41,7 @@ if TYPE_CHECKING:
 MARKER = "platoon.json"
 
 
-def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``platoon`` verb to the subparsers of ``popocp``'s command line."""
     sub = subparsers.add_parser(
         "platoon",
