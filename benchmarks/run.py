@@ -38,11 +38,15 @@ PLANE_DIRECT_MEMORY_MB = 8192
 SINGLE = ["multistart.shifts=[]"]
 
 
-def run_job(job: dict, threads: int = 1, timeout: float = 3600, package: Path | None = None) -> dict:
-    """Run one job in a fresh process; adds its wall time. ``package``: a checkout whose popocp the job imports."""
+def run_job(
+    job: dict, threads: int = 1, timeout: float = 3600, package: Path | None = None, env: dict | None = None
+) -> dict:
+    """Run one job in a fresh process; adds its wall time. ``package``: a checkout whose popocp the job imports;
+    ``env``: more environment variables."""
     path = [str(package)] if package is not None else []
     env = {
         **os.environ,
+        **(env or {}),
         "OMP_NUM_THREADS": str(threads),
         "MPLBACKEND": "Agg",
         "PYTHONPATH": os.pathsep.join([*path, str(HERE), os.environ.get("PYTHONPATH", "")]),
@@ -363,6 +367,51 @@ def profile_cases(cells: list[int]) -> list[dict]:
     ]
 
 
+def thread_cases(repeats: int, plane_cells: int) -> list[dict]:
+    """One start of the direct method (the profile job) with the Hessian on 1 and on 2 threads
+    (``POPOCP_NUM_THREADS``), alternating, on the paper's problem and on ``plane_gather``'s plane."""
+    problems = {
+        "paper": (SPEC, SINGLE),
+        "plane": (PLANE_SPEC, [f"discretization.cells={plane_cells}"]),
+    }
+    runs: dict[tuple[str, int], list[dict]] = {(name, n): [] for name in problems for n in (1, 2)}
+    for _ in range(repeats):
+        for (name, n), done in runs.items():
+            spec, settings = problems[name]
+            job = {"kind": "profile", "spec": spec, "settings": settings}
+            done.append(run_job(job, env={"POPOCP_NUM_THREADS": str(n)}))
+    rows = []
+    for (name, n), done in runs.items():
+        good = [r for r in done if "nlp_hess_l_s" in r]
+        row = {"case": f"threads, {name}, Hessian on {n}", **(good[-1] if good else done[-1]), "repeats": len(good)}
+        for key in ("wall_s", "ipopt_s", "nlp_hess_l_s"):
+            if good:
+                row[key] = float(np.median([r[key] for r in good]))
+        rows.append(row)
+    return rows
+
+
+def thread_summary(rows: list[dict]) -> list[str]:
+    """The Hessian's time on 2 threads against 1 (medians measured alternating in one run)."""
+    by_case = {r["case"]: r for r in rows if r["case"].startswith("threads") and "nlp_hess_l_s" in r}
+    lines = []
+    for name in ("paper", "plane"):
+        one, two = by_case.get(f"threads, {name}, Hessian on 1"), by_case.get(f"threads, {name}, Hessian on 2")
+        if not (one and two):
+            continue
+        lines += [
+            "",
+            (
+                f"Hessian threads (`POPOCP_NUM_THREADS`), {name}, {one['cells']} cells, one start, medians of "
+                f"{min(one['repeats'], two['repeats'])} alternating: the {one['hessian_calls']} Hessians took "
+                f"{two['nlp_hess_l_s']:.2f} s on 2 threads against {one['nlp_hess_l_s']:.2f} s on 1 "
+                f"(**{two['nlp_hess_l_s'] / one['nlp_hess_l_s']:.2f}×**); Ipopt {two['ipopt_s']:.2f} s against "
+                f"{one['ipopt_s']:.2f} s, the whole process {two['wall_s']:.2f} s against {one['wall_s']:.2f} s."
+            ),
+        ]
+    return lines
+
+
 def montecarlo_cases(robots: int, repeats: int) -> list[dict]:
     """10^6 robots × 100 intervals under the direct optimum (the time is the simulation's alone)."""
     job = {"kind": "montecarlo", "spec": SPEC, "settings": SINGLE, "robots": robots, "seed": 1}
@@ -646,6 +695,7 @@ def write_results(rows: list[dict], info: dict) -> None:
     lines += plane_summary(rows)
     lines += diffusion_summary(rows)
     lines += fast_path_summary(rows)
+    lines += thread_summary(rows)
     for cells in sorted({r["cells"] for r in rows if r["case"].startswith("peer")}):
         peers = {r["case"]: r for r in rows if r["case"].startswith("peer") and r["cells"] == cells}
         rockit = peers.get("peer, rockit MultipleShooting (RK4, exact Hessian)")
@@ -679,7 +729,7 @@ def main() -> None:
     parser.add_argument("--report", action="store_true", help="only rewrite RESULTS.md from results.json")
     parser.add_argument(
         "--cases",
-        default="profile,Monte Carlo,paper,scaling,options,peer,fatrop,diffusion,fast path,closed loop,plane",
+        default="profile,Monte Carlo,paper,scaling,options,peer,fatrop,diffusion,fast path,threads,closed loop,plane",
         help="comma-separated case groups (default: all)",
     )
     parser.add_argument("--baseline", default="main", help="git revision the 'fast path' group compares with")
@@ -705,6 +755,7 @@ def main() -> None:
         ("fatrop", lambda: fatrop_cases([20] if args.quick else [30, 50], 20 if args.quick else 30)),
         ("diffusion", lambda: diffusion_cases(100 if args.quick else 400, repeats)),
         ("fast path", lambda: fast_path_cases(repeats, args.baseline)),
+        ("threads", lambda: thread_cases(1 if args.quick else 5, 8 if args.quick else 16)),
         ("closed loop", lambda: closed_loop_cases(10**4 if args.quick else 10**5, 2 if args.quick else 4)),
         (
             "plane",
