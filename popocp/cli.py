@@ -467,7 +467,7 @@ def _simulate(args) -> int:
 def _convergence(args) -> int:
     from popocp.analysis.convergence import DEFAULT_CELLS, convergence
     from popocp.discretize.schemes import SCHEMES
-    from popocp.io import write_atomic, write_json
+    from popocp.io import replaceable, write_atomic, write_directory, write_json
 
     problem = _load(args)
     cells = args.cells or list(DEFAULT_CELLS)
@@ -482,11 +482,17 @@ def _convergence(args) -> int:
     if unknown:
         raise SpecError(f"unknown scheme {quote(unknown[0])} (allowed: {', '.join(SCHEMES)})", source="--schemes")
     directory = output_directory(args.output, Path("runs") / f"{problem.name}-convergence")
+    replaceable(directory, "convergence.json")  # a directory in the way fails now, not after the study
     study = convergence(problem, cells, schemes, announce=_announce)
     table = study.table()
     print(table)
-    write_atomic(directory / "convergence.md", table + "\n")
-    write_json(directory / "convergence.json", {"spec": str(args.spec), **study.summary()})
+
+    def write(staging: Path) -> None:
+        write_atomic(staging / "convergence.md", table + "\n")
+        summary = {"spec": str(args.spec), "popocp_version": __version__, **study.summary()}
+        write_json(staging / "convergence.json", summary)
+
+    write_directory(directory, "convergence.json", write)  # both files at once, like every other output
     print(f"written to {directory}")
     return 0
 

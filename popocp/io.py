@@ -237,6 +237,7 @@ OUTPUT_KINDS = {
     "sweep.json": "sweep",
     "compare.json": "comparison",
     "platoon.json": "platoon run",
+    "convergence.json": "convergence study",
 }
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import copy
 import errno
+import json
 import os
 import signal
 import subprocess
@@ -37,6 +38,7 @@ KINDS = {
     "sweep": "sweep.json",
     "comparison": "compare.json",
     "platoon run": "platoon.json",
+    "convergence study": "convergence.json",
 }
 
 
@@ -438,7 +440,13 @@ def test_iteration_limits_written_as_floats_are_integers():
 
 @pytest.mark.parametrize(
     ("command", "kind"),
-    [("solve", "result"), ("closed-loop", "closed-loop study"), ("compare", "comparison"), ("platoon", "platoon run")],
+    [
+        ("solve", "result"),
+        ("closed-loop", "closed-loop study"),
+        ("compare", "comparison"),
+        ("platoon", "platoon run"),
+        ("convergence", "convergence study"),
+    ],
 )
 def test_a_directory_in_the_way_is_refused_before_any_solve(capsys, tmp_path, command, kind):
     mine = tmp_path / "mine"
@@ -467,6 +475,8 @@ def test_another_kind_of_popocp_output_in_the_way_is_named(capsys, tmp_path):
         ("compare", "comparison", "platoon run"),
         ("platoon", "platoon run", "result"),
         ("platoon", "platoon run", "comparison"),
+        ("convergence", "convergence study", "result"),
+        ("solve", "result", "convergence study"),
     ]:
         vary = ["--vary", "epsilon=1e-3,1e-2"] if command == "sweep" else []
         code, out, err = run(capsys, [command, INPUTS.get(command, PAPER), *vary, "-o", tmp_path / other])
@@ -476,7 +486,7 @@ def test_another_kind_of_popocp_output_in_the_way_is_named(capsys, tmp_path):
     assert all([p.name for p in (tmp_path / kind).iterdir()] == [marker] for kind, marker in KINDS.items())
 
 
-@pytest.mark.parametrize("command", ["solve", "closed-loop", "compare", "platoon"])
+@pytest.mark.parametrize("command", ["solve", "closed-loop", "compare", "platoon", "convergence"])
 def test_a_symlink_or_the_current_directory_as_output_is_refused_before_any_solve(
     capsys, tmp_path, monkeypatch, command
 ):
@@ -605,3 +615,14 @@ def test_usage_errors_are_one_line_with_where_to_look(capsys, arguments, needle)
     err = capsys.readouterr().err
     assert done.value.code == 2 and len(err.splitlines()) == 1 and err.startswith(needle)
     assert err.rstrip().endswith("--help)")
+
+
+def test_convergence_writes_its_directory_whole_and_replaces_its_own(capsys, tmp_path):
+    """It wrote file by file into any directory, through a symbolic link too."""
+    arguments = ["convergence", PAPER, "--set", "intervals=4", "--cells", "8", "16", "--schemes", "upwind1"]
+    out = tmp_path / "conv"
+    assert run(capsys, [*arguments, "-o", out])[0] == 0
+    (out / "stale.txt").write_text("from before")  # a file that the next study does not write
+    assert run(capsys, [*arguments, "-o", out])[0] == 0
+    assert sorted(p.name for p in out.iterdir()) == ["convergence.json", "convergence.md"]
+    assert json.loads((out / "convergence.json").read_text())["popocp_version"]
