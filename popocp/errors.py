@@ -1,8 +1,9 @@
-"""The package's own error type for bad input."""
+"""The package's own error type for bad input, and the helpers of its messages."""
 
 from __future__ import annotations
 
 import functools
+import numbers
 from typing import Any
 
 
@@ -45,3 +46,9 @@ def quote(value: object, limit: int = QUOTE_LENGTH) -> str:
     "'xxxxxxxx…"
     """
     return shorten(repr(value), limit)
+
+
+def whole_number(value: object) -> bool:
+    """Whether ``value`` is an integer (Python's or numpy's) and not a bool: what a count, a seed or a number of
+    workers given to popocp must be."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)

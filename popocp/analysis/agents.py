@@ -77,7 +77,6 @@ from __future__ import annotations
 
 import functools
 import math
-import numbers
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -87,7 +86,7 @@ from typing import TYPE_CHECKING, Any, cast
 import numpy as np
 
 from popocp.discretize.grid import Grid, PlaneGrid
-from popocp.errors import SpecError, quote
+from popocp.errors import SpecError, quote, whole_number
 from popocp.model import Field, Profile
 from popocp.optimize.result import SNAPSHOT_FRACTIONS, Result, problem_and_controls
 from popocp.optimize.solve import evaluate, reduced_problem
@@ -1030,11 +1029,9 @@ def check_arguments(
             "finite horizon of many relaxation times with the constant controls to watch the robots"
         )
     for name, count in (("robots", robots), ("the chunk", chunk)):
-        if isinstance(count, bool) or not isinstance(count, numbers.Integral):
+        if not whole_number(count):
             raise TypeError(f"{name} must be a whole number (got {count!r})")
-    if not isinstance(seed, np.random.SeedSequence) and (
-        isinstance(seed, bool) or not isinstance(seed, numbers.Integral)
-    ):
+    if not isinstance(seed, np.random.SeedSequence) and not whole_number(seed):
         raise TypeError(f"the seed must be a whole number or a numpy SeedSequence (got {seed!r})")
     if not 1 <= chunk <= MAX_ROBOTS:
         raise ValueError(f"the chunk must be from 1 to {MAX_ROBOTS:,} robots (got {chunk})")

@@ -37,7 +37,6 @@ they ran.
 from __future__ import annotations
 
 import math
-import numbers
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -50,7 +49,7 @@ from popocp._version import __version__
 from popocp.analysis.agents import Motion, advance, initial_robots, inside, robot_motion
 from popocp.control.disturbances import MIN_SPEED_MULTIPLIER, Disturbances, parse_disturbances
 from popocp.control.observers import check_states_distinguishable, estimate_density, fit_speed_scale, infer_states
-from popocp.errors import SpecError
+from popocp.errors import SpecError, whole_number
 from popocp.io import file_hashes, write_controls_csv, write_directory, write_json
 from popocp.optimize.indirect import NCGOptions, projected_ncg
 from popocp.optimize.objective import ControlCostL1
@@ -780,7 +779,7 @@ def check_settings(
         ("seed", seed),
     )
     for name, count in counts:
-        if isinstance(count, bool) or not isinstance(count, numbers.Integral):
+        if not whole_number(count):
             raise SpecError(f"must be a whole number (got {count!r})", source="closed loop", path=name)
     if not isinstance(estimate, bool):
         raise SpecError(f"must be true or false (got {estimate!r})", source="closed loop", path="estimate")

@@ -43,7 +43,7 @@ import numpy as np
 
 from popocp.discretize.grid import Grid, PlaneGrid
 from popocp.discretize.schemes import SCHEMES
-from popocp.errors import SpecError, quote
+from popocp.errors import SpecError, quote, whole_number
 from popocp.io import CSV_TIME_COLUMNS, read_controls_csv
 from popocp.model import BOUNDARIES, Field, PopulationModel, Profile, Transition
 from popocp.optimize.objective import (
@@ -340,7 +340,7 @@ class Problem:
             is built).
         """
         shape = self.discretization.shape if cells is None else _shape(cells, self.dimension)
-        if len(shape) != self.dimension or not all(type(n) is int and n >= 1 for n in shape):
+        if len(shape) != self.dimension or not all(whole_number(n) and n >= 1 for n in shape):
             raise ValueError(f"cells must be {self.dimension} whole number(s) of at least 1 (got {cells!r})")
         if math.prod(shape) > limits.MAX_CELLS:
             raise ValueError(f"{grid_label(shape)} cells, above {limits.MAX_CELLS:,} (the limit)")
@@ -535,10 +535,10 @@ def grid_label(shape: tuple[int, ...]) -> str:
 
 def _shape(cells: Any, dimension: int) -> tuple[Any, ...]:
     """``cells`` per axis: an integer for every axis, or one per axis (checked by :meth:`Problem.grid`)."""
-    if isinstance(cells, (int, np.integer)) and not isinstance(cells, bool):
+    if whole_number(cells):
         return (int(cells),) * dimension
     if isinstance(cells, Iterable) and not isinstance(cells, (str, bytes)):
-        return tuple(int(n) if isinstance(n, (int, np.integer)) and not isinstance(n, bool) else n for n in cells)
+        return tuple(int(n) if whole_number(n) else n for n in cells)
     return (cells,)
 
 

@@ -58,7 +58,6 @@ import heapq
 import importlib.util
 import logging
 import multiprocessing
-import numbers
 import os
 import signal
 import sys
@@ -69,7 +68,7 @@ from dataclasses import dataclass
 from types import FrameType
 from typing import Any, Self
 
-from popocp.errors import SpecError
+from popocp.errors import SpecError, whole_number
 
 #: How to install the optional parallel engine, quoted in every message that needs it.
 INSTALL_HINT = "pip install 'popocp[dask]' (or: pip install 'dask[distributed]')"
@@ -214,7 +213,7 @@ def check_workers(workers: int | None, scheduler: str | None, source: str = "com
         For both given, a count outside 1 … :data:`MAX_WORKERS`, an empty address, or more than one worker
         (or a scheduler) without Dask installed, whose message says how to install it.
     """
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, numbers.Integral)):
+    if workers is not None and not whole_number(workers):
         raise SpecError(f"--workers must be a whole number (got {workers!r})", source=source)
     if scheduler is not None and not isinstance(scheduler, str):
         raise SpecError(

@@ -36,7 +36,6 @@ import functools
 import io
 import json
 import math
-import numbers
 import shutil
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -47,7 +46,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from popocp._version import __version__
-from popocp.errors import SpecError, shorten
+from popocp.errors import SpecError, shorten, whole_number
 from popocp.io import (
     in_the_way,
     read_json,
@@ -297,7 +296,7 @@ def prepare(
     if isinstance(vary, str) or not all(isinstance(text, str) for text in vary):
         raise SpecError(f"give a list of KEY=VALUES strings (got {vary!r})", source="--vary")
     for name, count in (("--robots", robots), ("--seed", seed)):
-        if isinstance(count, bool) or not isinstance(count, numbers.Integral):
+        if not whole_number(count):
             raise SpecError(f"{name} must be a whole number (got {count!r})", source="command line")
     if method not in METHODS:
         raise SpecError(f"unknown method {method!r} (allowed: {', '.join(METHODS)})", source="--method")
