@@ -278,6 +278,40 @@ def file_hashes(directory: Path) -> dict[str, str]:
     }
 
 
+#: The key under which a sealed JSON file records the SHA-256 of its other keys (:func:`sealed`).
+SEAL_KEY = "content_sha256"
+
+
+def content_hash(data: Mapping[str, Any]) -> str:
+    """SHA-256 of ``data`` without :data:`SEAL_KEY`, as canonical JSON (sorted keys, no spaces).
+
+    The same for the mapping written and the one read back from the file: the numbers are taken as JSON
+    gives them back (a float's shortest repr reads back as the same float).
+    """
+    plain = json.loads(json.dumps({k: v for k, v in data.items() if k != SEAL_KEY}, default=_json_default))
+    text = json.dumps(plain, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def sealed(data: Mapping[str, Any]) -> dict[str, Any]:
+    """``data`` with its :func:`content_hash` under :data:`SEAL_KEY`, so that a reader sees a hand edit."""
+    return {**data, SEAL_KEY: content_hash(data)}
+
+
+def check_seal(data: Mapping[str, Any], path: Path) -> None:
+    """Refuse the content of a sealed JSON file whose values are not those it was written with.
+
+    Raises
+    ------
+    SpecError
+        ``FILE: changed after popocp wrote it (...)``, or, without :data:`SEAL_KEY`, that it predates the seal.
+    """
+    if SEAL_KEY not in data:
+        raise SpecError(f"has no {SEAL_KEY}: written by an earlier popocp; run it again", source=str(path))
+    if data[SEAL_KEY] != content_hash(data):
+        raise SpecError(f"changed after popocp wrote it: its values do not match its {SEAL_KEY}", source=str(path))
+
+
 def write_error(path: Path, error: OSError) -> SpecError:
     """``FILE: cannot write: <why>`` for an OSError met while writing ``path`` (which the error may not name)."""
     return SpecError(f"cannot write: {error.strerror or error}", source=str(path))

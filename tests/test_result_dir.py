@@ -20,7 +20,7 @@ import pytest
 import popocp
 from popocp import Result, SpecError, cli
 from popocp.analysis.compare import Comparison
-from popocp.io import write_error, write_npz
+from popocp.io import content_hash, write_error, write_npz
 from popocp.spec import limits
 
 from .conftest import PAPER_SPEC, snapshot
@@ -270,12 +270,35 @@ def test_an_empty_or_truncated_npz_is_refused(saved, content):
 
 
 def rehash(directory, name):
-    """Make summary.json agree with a file changed on purpose (as a crafted directory would)."""
-    import hashlib
+    """Make summary.json agree with a file changed on purpose, and seal it again (as a crafted directory would)."""
+    from popocp.io import sealed
 
     summary = json.loads((directory / "summary.json").read_text())
     summary["files"][name] = hashlib.sha256((directory / name).read_bytes()).hexdigest()
-    (directory / "summary.json").write_text(json.dumps(summary))
+    (directory / "summary.json").write_text(json.dumps(sealed(summary)))
+
+
+def test_a_hand_edit_of_the_summary_is_refused(saved):
+    """J_fine changed by hand (every file still matches its hash): the summary's own hash no longer does."""
+    text = (saved / "summary.json").read_text()
+    summary = json.loads(text)
+    assert summary["content_sha256"] == content_hash(summary)  # of the other keys, as written
+    (saved / "summary.json").write_text(text.replace(f'"J_fine": {summary["J_fine"]!r}', '"J_fine": 2.5'))
+    error = load_error(saved)
+    assert error.source == str(saved / "summary.json")
+    assert error.reason == "changed after popocp wrote it: its values do not match its content_sha256"
+    del summary["content_sha256"]  # as an earlier popocp wrote it
+    (saved / "summary.json").write_text(json.dumps(summary))
+    assert load_error(saved).reason == "has no content_sha256: written by an earlier popocp; run it again"
+
+
+def test_the_seal_is_of_the_values_not_of_the_layout():
+    """Canonical JSON: the same hash for the mapping written (numpy scalars, any key order) and the one read back."""
+    written = {"b": np.float64(0.1) + np.float64(0.2), "a": [np.int64(3), "μ"], "c": {"y": 1e-300, "x": None}}
+    read_back = json.loads(json.dumps(written, indent=2, default=lambda value: value.item()))
+    assert content_hash(written) == content_hash(dict(reversed(list(read_back.items()))))
+    assert content_hash({**read_back, "b": 0.30000000000000004}) == content_hash(written)  # the same float
+    assert content_hash({**read_back, "b": 0.3}) != content_hash(written)
 
 
 def test_a_truncated_npz_with_a_matching_hash_is_refused(saved):

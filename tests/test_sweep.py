@@ -18,6 +18,7 @@ import pytest
 import popocp
 from popocp.cli import main
 from popocp.errors import SpecError
+from popocp.io import sealed
 from popocp.studies.cases import combine, parse_variation
 from popocp.studies.sweep import prepare
 
@@ -341,12 +342,21 @@ def test_resume_recomputes_nothing_and_only_what_is_missing(capsys, tmp_path):
         k: v for k, v in before.items() if first[1]["id"] not in k
     }
     assert [numbers(r) for r in rows(tmp_path)] == [numbers(r) for r in first]  # and gives the same numbers
-    # so is one whose robots' file lacks a value of the row (simulate.json is not among the summary's hashes)
-    (tmp_path / first[2]["directory"] / "simulate.json").write_text('{"J_mc": 123}')
-    code, out, _ = sweep_cli(capsys, *arguments, "--resume")
-    assert code == 0 and "resuming: 2 of 3 cases are done" in out
-    assert "case 2 (epsilon=0.01): running it again" in out and "simulate.json: 'ci95' is missing" in out
-    assert [numbers(r) for r in rows(tmp_path)] == [numbers(r) for r in first]
+    # so is one whose robots' file lacks a value of the row (simulate.json is not among the summary's hashes),
+    # whose J_mc was edited by hand (its own hash), or that is another result's (sealed again, by result_sha256)
+    simulation_path = tmp_path / first[2]["directory"] / "simulate.json"
+    simulation = json.loads(simulation_path.read_text())
+    other = json.loads((tmp_path / first[0]["directory"] / "summary.json").read_text())["content_sha256"]
+    for damaged, wanted in (
+        ('{"J_mc": 123}', "simulate.json: 'ci95' is missing"),
+        (json.dumps({**simulation, "J_mc": 123}), "simulate.json: changed after popocp wrote it"),
+        (json.dumps(sealed({**simulation, "result_sha256": other})), "simulate.json: result_sha256: is not that of"),
+    ):
+        simulation_path.write_text(damaged)
+        code, out, _ = sweep_cli(capsys, *arguments, "--resume")
+        assert code == 0 and "resuming: 2 of 3 cases are done" in out
+        assert "case 2 (epsilon=0.01): running it again" in out and wanted in out
+        assert [numbers(r) for r in rows(tmp_path)] == [numbers(r) for r in first]
 
 
 #: The arguments of the two-case sweep that the tests of a damaged directory resume.
@@ -361,10 +371,11 @@ def finished(tmp_path_factory) -> Path:
     return out
 
 
-def edit_summary(folder: Path, change) -> None:
+def edit_summary(folder: Path, change, seal: bool = True) -> None:
+    """Change a case's summary.json, and seal it again unless ``seal`` is False (a plain hand edit)."""
     summary = json.loads((folder / "summary.json").read_text())
     change(summary)
-    (folder / "summary.json").write_text(json.dumps(summary))
+    (folder / "summary.json").write_text(json.dumps(sealed(summary) if seal else summary))
 
 
 @pytest.mark.parametrize(
@@ -374,6 +385,11 @@ def edit_summary(folder: Path, change) -> None:
             lambda folder: (edit_summary(folder, lambda s: s.update(J_fine=123)), (folder / "density.npz").unlink()),
             "incomplete result directory: density.npz is missing",
             id="tampered-summary-and-missing-file",
+        ),
+        pytest.param(  # J_fine alone changed by hand: every file still matches, the summary's own hash does not
+            lambda folder: edit_summary(folder, lambda s: s.update(J_fine=123), seal=False),
+            "summary.json: changed after popocp wrote it: its values do not match its content_sha256",
+            id="hand-edited-J_fine",
         ),
         pytest.param(
             lambda folder: edit_summary(folder, lambda s: s["switching_times"].update(u1=[0.5])),

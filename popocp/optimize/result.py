@@ -16,10 +16,12 @@ from popocp._version import __version__
 from popocp.errors import SpecError, quote
 from popocp.io import (
     OUTPUT_KINDS,
+    check_seal,
     file_hashes,
     output_kind,
     read_bounded,
     read_controls_csv,
+    sealed,
     write_atomic,
     write_controls_csv,
     write_directory,
@@ -229,7 +231,8 @@ class Result:
         The files are ``summary.json``, ``controls.csv``, ``density.npz``, ``spec.yaml``, ``cost_history.csv``
         for the indirect method, and the PNG figures. An existing result directory is replaced; any other
         non-empty directory is refused (a :class:`SpecError`). ``summary.json`` records the SHA-256 of every
-        other file under ``files``, which :meth:`load` checks. Returns ``directory``.
+        other file under ``files``, and of its own values as ``content_sha256`` (:func:`popocp.io.sealed`), which
+        :meth:`load` checks. Returns ``directory``.
 
         With a ``drawer`` (:class:`popocp.plotting.background.FigureProcess`) the figures are drawn in its
         process while this one writes the other files; the files are the same.
@@ -237,7 +240,7 @@ class Result:
 
         def write(staging: Path) -> None:
             self._write_files(staging, figures, drawer)
-            write_json(staging / "summary.json", {**self.summary(), "files": file_hashes(staging)})
+            write_json(staging / "summary.json", sealed({**self.summary(), "files": file_hashes(staging)}))
 
         return write_directory(Path(directory), "summary.json", write)
 
@@ -294,7 +297,8 @@ class Result:
     def load(cls, directory: str | Path) -> Result:
         """Read a result directory written by :meth:`save`, checking that it is complete and of one run.
 
-        Every file listed in ``summary.json`` must be there with its recorded
+        ``summary.json`` must have the values its ``content_sha256`` was made of
+        (no hand edit), and every file it lists must be there with its recorded
         SHA-256; ``density.npz`` must hold the arrays of the problem in
         ``spec.yaml``, each checked by its header (shape, type, at most
         :data:`~popocp.spec.limits.MAX_RESULT_FILE_BYTES` bytes) before it is read.
@@ -506,6 +510,7 @@ def _read_summary(path: Path) -> dict[str, Any]:
     if isinstance(summary, dict) and "popocp_version" in summary and "files" not in summary:
         raise SpecError("written by a popocp without file hashes; solve again", source=str(path))
     validate(summary, SUMMARY_SCHEMA, failure(str(path), None), "summary.json")
+    check_seal(summary, path)
     return summary
 
 

@@ -3,7 +3,8 @@
 The output directory holds
 
 - ``cases/<id>/``: each case's usual result files (:meth:`popocp.Result.save`), ``simulate.json`` with
-  ``robots``; ``<id>`` is the case's hash (:func:`popocp.studies.cases.case_id`);
+  ``robots`` (sealed, :func:`popocp.io.sealed`, and naming its result by the seal of ``summary.json``,
+  ``result_sha256``); ``<id>`` is the case's hash (:func:`popocp.studies.cases.case_id`);
 - ``sweep.csv`` and ``sweep.json``: one row per case, in the sweep's order (:data:`COLUMNS` after the varied
   keys), rewritten atomically when a case finishes and the last write is a second old (:class:`_Tables`),
   and always at an interruption and at the end: a row can wait for the next case to finish, while the case's
@@ -48,6 +49,8 @@ import numpy as np
 from popocp._version import __version__
 from popocp.errors import SpecError, shorten, whole_number
 from popocp.io import (
+    SEAL_KEY,
+    check_seal,
     in_the_way,
     read_json,
     read_output,
@@ -492,7 +495,7 @@ def _finished_row(
         return None
     try:
         summary = _case_summary(case, folder, sweep.method)
-        simulation = _case_simulation(folder) if sweep.robots else None
+        simulation = _case_simulation(folder, summary) if sweep.robots else None
     except SpecError as error:
         if announce:
             announce(f"{case.label}: running it again, its directory is incomplete or changed: {error}")
@@ -547,27 +550,32 @@ def _case_summary(case: Case, folder: Path, method: str) -> dict[str, Any]:
 #: What a case's row reads of its ``simulate.json`` (:class:`popocp.analysis.agents.Simulation`).
 SIMULATION_SCHEMA: dict[str, Any] = {
     "type": "object",
-    "required": ["J_mc", "ci95"],
+    "required": ["J_mc", "ci95", "result_sha256"],
     "properties": {
         "J_mc": {"type": "number"},
+        "result_sha256": {"type": "string"},
         "ci95": {"type": "array", "items": {"type": "number"}, "minItems": 2, "maxItems": 2},
     },
 }
 
 
-def _case_simulation(folder: Path) -> dict[str, Any]:
-    """``simulate.json`` of a case's directory, with what its row needs.
+def _case_simulation(folder: Path, summary: Mapping[str, Any]) -> dict[str, Any]:
+    """``simulate.json`` of a case's directory, with what its row needs, of the result whose ``summary`` is given.
 
     Raises
     ------
     SpecError
-        If it is missing, is not JSON or lacks a value of the row.
+        If it is missing, is not JSON, lacks a value of the row, was changed since it was written (its seal,
+        :func:`popocp.io.sealed`) or is of another result (its ``result_sha256``).
     """
     from popocp.spec.validation import failure, validate
 
     path = folder / "simulate.json"
     simulation = read_json(path, "simulation")
     validate(simulation, SIMULATION_SCHEMA, failure(str(path), None), "simulate.json")
+    check_seal(simulation, path)
+    if simulation["result_sha256"] != summary[SEAL_KEY]:
+        raise SpecError(f"result_sha256: is not that of summary.json's {SEAL_KEY}", source=str(path))
     return dict(simulation)
 
 

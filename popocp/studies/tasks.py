@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from popocp.io import write_json
+from popocp.io import SEAL_KEY, sealed, write_json
 from popocp.studies.executor import TaskError
 
 if TYPE_CHECKING:
@@ -93,14 +93,15 @@ def _outcome(result: Result, task: Mapping[str, Any]) -> CaseOutcome:
     """Save a case's Result (and run its robots) in a scratch directory; its files and its row."""
     with tempfile.TemporaryDirectory(prefix="popocp-case-") as scratch:
         case = result.save(Path(scratch) / "case", figures=task["figures"])
+        summary = json.loads((case / "summary.json").read_bytes())
         simulation = None
         if task["robots"]:
             from popocp.analysis.agents import simulate
 
             simulation = simulate(result, robots=task["robots"], seed=task["seed"])
-            write_json(case / "simulate.json", simulation.summary())
+            # sealed, and tied to the case's result by the seal of its summary.json
+            write_json(case / "simulate.json", sealed({**simulation.summary(), "result_sha256": summary[SEAL_KEY]}))
         files = {path.name: path.read_bytes() for path in sorted(case.iterdir()) if path.is_file()}
-    summary = json.loads(files["summary.json"])
     return CaseOutcome(files, case_row(summary, json.loads(files["simulate.json"]) if simulation else None))
 
 
