@@ -246,8 +246,9 @@ def plane_with_everything() -> popocp.Problem:
         state["diffusion"] = "0.1 + 0.05 * sin(x)"
     data["controls"][4]["zones"] = {"west": "x < 5", "east": "x >= 5"}
     data["transitions"][0]["where"] = "1 + 0.5 * cos(y)"
+    # a short horizon, so that 3 RK4 steps per interval are stable (the exit rates reach 4.4 per unit time)
     return popocp.build_problem(data).with_settings(
-        {"discretization.cells": 6, "intervals": 4, "transcription.steps_per_interval": 3}
+        {"discretization.cells": 6, "intervals": 4, "horizon": 4.0, "transcription.steps_per_interval": 3}
     )
 
 

@@ -184,6 +184,44 @@ def _face_by_face(left, right, dx, scheme, boundary):
     return matrix
 
 
+@pytest.mark.parametrize("scheme", sorted(SCHEMES))
+def test_the_rk4_courant_limit_is_where_the_step_of_the_assembled_periodic_transport_starts_to_grow(scheme):
+    """The assembled matrix on a ring, not the stencil: its RK4 step has spectral radius 1 (to round-off) up to the
+    limit, and above 1 beyond it; upwind1's limit is the classical 1.3926 of RK4 with first-order upwinding."""
+    from popocp.discretize.schemes import transport_matrix
+
+    cells, dx, speed = 64, 0.5, 2.0
+    matrix = transport_matrix(np.full(cells + 1, speed), dx, SCHEMES[scheme], boundary="periodic").toarray()
+    limit = SCHEMES[scheme].rk4_courant_limit
+
+    def radius(courant):
+        z = (courant * dx / speed) * matrix
+        step = np.eye(cells) + z @ (np.eye(cells) + z / 2 @ (np.eye(cells) + z / 3 @ (np.eye(cells) + z / 4)))
+        return np.max(np.abs(np.linalg.eigvals(step)))
+
+    assert radius(0.999 * limit) <= 1 + 1e-9 and radius(limit) <= 1 + 1e-9
+    assert radius(1.01 * limit) > 1 + 1e-6
+    if scheme == "upwind1":
+        assert limit == pytest.approx(1.3926, abs=1e-4)
+
+
+def test_explicit_rk4_steps_beyond_the_stability_limit_are_refused_before_the_solve():
+    """The reported defect: 1 step per interval on 160 cells solved to J = 947 (about 1.4 is possible), a success."""
+    from popocp.errors import SpecError
+    from popocp.spec.problem import load
+
+    from .conftest import PAPER_SPEC
+
+    settings = ["discretization.cells=160", "intervals=20", "multistart.shifts=[]"]
+    with pytest.raises(SpecError, match=r"transcription\.steps_per_interval: 1 per interval give RK4 steps") as caught:
+        reduced_problem(load(PAPER_SPEC, [*settings, "transcription.steps_per_interval=1"]))
+    assert "Courant number h × (speed / cell width + exit rate) of 3, above 1.732" in caught.value.reason
+    assert "use at least 2, or auto" in caught.value.reason
+    stable = reduced_problem(load(PAPER_SPEC, [*settings, "transcription.steps_per_interval=2"]))
+    densities = stable.forward(np.full((20, 3), 0.5))
+    assert np.all(np.isfinite(densities)) and np.max(np.abs(densities)) < 10  # bounded: a probability density
+
+
 @pytest.mark.parametrize("boundary", ["outflow", "reflecting", "periodic"])
 @pytest.mark.parametrize("scheme", sorted(SCHEMES))
 def test_transport_matrix_equals_the_fluxes_written_face_by_face(scheme, boundary):

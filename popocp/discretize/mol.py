@@ -228,12 +228,15 @@ class Discretization:
         ``speed_scale`` of state i (1 by default). Diffusion does not count: it is stepped exactly
         (:mod:`popocp.discretize.diffusion`).
         """
+        return max(1, math.ceil(interval * self.stiffness(speed_scale) / courant - 1e-12))
+
+    def stiffness(self, speed_scale: np.ndarray | None = None) -> float:
+        """``max_i s_i Σ_axes max|v_{i,a}| / Δ_a + max exit rate``: an RK4 step h has Courant number ``h ×`` this."""
         spacing = np.array([axis.dx for axis in self.grid.axes])
         transport = self.max_speeds @ (1.0 / spacing)
         if speed_scale is not None:
             transport = transport * np.asarray(speed_scale, dtype=float)
-        stiffness = float(np.max(transport)) + self.max_exit_rate()
-        return max(1, math.ceil(interval * stiffness / courant - 1e-12))
+        return float(np.max(transport)) + self.max_exit_rate()
 
     def mass(self, rho: np.ndarray) -> np.ndarray:
         """Total mass ``Σ ρ |cell|`` over the last axis of stacked states."""

@@ -26,6 +26,7 @@ only, so that the spec layer can check scheme names without loading it.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -53,6 +54,33 @@ class Scheme:
     name: str
     stencil: dict[int, float]
     order: int
+
+    @cached_property
+    def rk4_courant_limit(self) -> float:
+        """The largest Courant number ``σ = |v| h / Δx`` at which classical RK4 is stable with this scheme.
+
+        Von Neumann analysis of the interior stencil: the semi-discrete transport of a Fourier mode
+        ``e^{ijθ}`` is ``(|v|/Δx) λ(θ)`` with ``λ(θ) = −(1 − e^{−iθ}) Σ_o c_o e^{ioθ}``, and a step multiplies it
+        by ``R(σ λ(θ))``, ``R(z) = 1 + z + z²/2 + z³/6 + z⁴/24``. The limit is the largest σ with
+        ``|R(σ λ(θ))| ≤ 1`` at every θ (bisection on :data:`FOURIER_MODES` angles): 1.393 for ``upwind1``,
+        1.745 for ``upwind3`` and 1.732 for ``upwind5``. Beyond it the short waves grow at every step.
+        """
+        theta = np.linspace(0.0, 2.0 * np.pi, FOURIER_MODES)
+        offsets, coefficients = np.array(list(self.stencil)), np.array(list(self.stencil.values()))
+        symbol = -(1.0 - np.exp(-1j * theta)) * (coefficients[:, None] * np.exp(1j * offsets[:, None] * theta)).sum(0)
+        low, high = 0.0, 4.0  # RK4's region reaches no further than 2.79 from the origin
+        for _ in range(50):
+            courant = 0.5 * (low + high)
+            z = courant * symbol
+            if np.max(np.abs(1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24)) <= 1.0 + 1e-12:
+                low = courant
+            else:
+                high = courant
+        return low
+
+
+#: Angles θ on [0, 2π] at which :attr:`Scheme.rk4_courant_limit` checks the amplification of a Fourier mode.
+FOURIER_MODES = 4097
 
 
 SCHEMES: dict[str, Scheme] = {

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
+from popocp.discretize.schemes import SCHEMES
 from popocp.errors import SpecError
 from popocp.optimize import registry
 from popocp.optimize.direct.base import Transcription
@@ -101,8 +102,36 @@ def _discretized(problem: Problem, cells: int | tuple[int, ...] | None) -> tuple
     steps = problem.transcription.steps_per_interval
     if steps is None or cells is not None:
         steps = _automatic_steps(problem, disc)
+    else:
+        check_stable_steps(problem, disc, steps)
     check_diffusion(problem, disc, problem.interval / steps)
     return disc, steps
+
+
+def check_stable_steps(problem: Problem, disc: Discretization, steps: int) -> None:
+    """Refuse ``transcription.steps_per_interval`` when RK4 with that step is unstable on the grid.
+
+    The step's Courant number ``h × stiffness`` (:meth:`Discretization.stiffness`, as the automatic choice
+    estimates it, which keeps it at :data:`~popocp.discretize.mol.DEFAULT_COURANT`) must not exceed the scheme's
+    :attr:`~popocp.discretize.schemes.Scheme.rk4_courant_limit`: beyond it the densities blow up, and J with them.
+
+    Raises
+    ------
+    SpecError
+        On ``transcription.steps_per_interval``, with the fewest steps that are stable.
+    """
+    limit = SCHEMES[disc.scheme_name].rk4_courant_limit
+    with np.errstate(over="ignore"):
+        courant = problem.interval / steps * disc.stiffness()
+    if courant > limit:
+        fewest = math.ceil(problem.interval * disc.stiffness() / limit - 1e-12) if math.isfinite(courant) else None
+        at_least = f"at least {fewest}" if fewest is not None else "far more"
+        raise problem.error(
+            ("transcription", "steps_per_interval"),
+            f"{steps} per interval give RK4 steps on the {grid_label(disc.grid.shape)}-cell grid a Courant number "
+            f"h × (speed / cell width + exit rate) of {courant:.3g}, above {limit:.3f}, where RK4 with "
+            f"{disc.scheme_name} is unstable (the densities would blow up); use {at_least}, or auto",
+        )
 
 
 def check_diffusion(problem: Problem, disc: Discretization, h: float) -> None:
