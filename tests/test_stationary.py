@@ -175,6 +175,20 @@ def test_solve_saves_and_loads(tmp_path):
     assert (tmp_path / "run" / "controls.csv").read_text().count("\n") == 2  # header and one row
 
 
+def test_evaluate_of_a_stationary_design_is_its_stationary_density():
+    """popocp.evaluate simulated a 1 h transient from the initial density (J 0.38 where ρ* gives 0.75)."""
+    problem = coverage(16)
+    design, u = stationary_problem(problem), U[None, :]
+    point = design.at(U)
+    evaluation = popocp.evaluate(problem, u)
+    assert (evaluation.J, evaluation.J_eps) == (point.J, point.J_eps)
+    np.testing.assert_array_equal(evaluation.states, [point.rho, point.rho])
+    assert evaluation.switching_times == {name: [] for name in problem.control_names}
+    assert evaluation.mass_out == pytest.approx(0.0, abs=1e-12) and evaluation.min_density == np.min(point.rho)
+    fine = popocp.evaluate(problem, u, cells=problem.discretization.fine_shape)
+    assert fine.J == stationary_problem(problem, problem.discretization.fine_shape).at(U).J
+
+
 def test_cli_check_refuses_a_stationary_result(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("MPLBACKEND", "Agg")
     controls = tmp_path / "controls.csv"

@@ -261,8 +261,44 @@ def evaluate(problem: Problem, controls: np.ndarray, *, cells: int | tuple[int, 
     Returns
     -------
     Evaluation
+        For a ``horizon: stationary`` problem, of the stationary density ρ* of the constant controls
+        (``states`` holds it twice, at 0 and at the nominal horizon, as a Result does; no switches).
+
+    Raises
+    ------
+    SpecError
+        As :func:`reduced_problem`, or where the chain of a stationary design is reducible at ``controls``.
     """
-    return _evaluation(problem, reduced_problem(problem, cells), problem.checked_controls(controls))
+    controls = problem.checked_controls(controls)
+    if problem.stationary:
+        return _stationary_evaluation(problem, controls, cells)
+    return _evaluation(problem, reduced_problem(problem, cells), controls)
+
+
+def _stationary_evaluation(problem: Problem, controls: np.ndarray, cells: int | tuple[int, ...] | None) -> Evaluation:
+    """:func:`evaluate` of a stationary design: ``Φ(ρ*)`` of its constant controls ``(1, C)``."""
+    stationary = stationary_problem(problem, cells)
+    with _naming_the_controls(problem):
+        point = stationary.at(controls[0])
+    return Evaluation(
+        point.J,
+        point.J_eps,
+        np.repeat(point.rho[None, :], 2, axis=0),
+        float(1.0 - stationary.volumes @ point.rho),
+        float(np.min(point.rho)),
+        stationary.discretization.grid.shape,
+        {name: [] for name in problem.control_names},
+    )
+
+
+@contextlib.contextmanager
+def _naming_the_controls(problem: Problem) -> Iterator[None]:
+    """Name the spec's ``controls`` in a :class:`ReducibleChain` raised by the design, which does not know the spec."""
+    try:
+        yield
+    except ReducibleChain as error:
+        located = problem.error(("controls",), error.reason)
+        raise ReducibleChain(error.reason, source=located.source, path=located.path, line=located.line) from None
 
 
 def fine_value(problem: Problem, controls: np.ndarray) -> tuple[float, int]:
@@ -552,7 +588,7 @@ def solve_stationary(
     stationary = stationary_problem(problem)
     given = None if guess is None else np.asarray(guess, dtype=float).reshape(1, -1)
     starts: list[Start] = []
-    try:
+    with _naming_the_controls(problem):
         for label, start in first_guesses(problem, given, multistart):
             if announce:
                 announce(_start_line(problem, label, f"stationary/{nlp.label}"))
@@ -562,12 +598,8 @@ def solve_stationary(
         winner = _best(starts)
         controls = winner.solution.controls
         point = stationary.at(controls[0])
-        fine = stationary_problem(problem, problem.discretization.fine_shape)
-        fine_J = fine.at(controls[0]).J
+        fine_J, fine_cells = fine_value(problem, controls)
         gap = point.gap
-    except ReducibleChain as error:  # raised by the design, which does not know the spec: name it here
-        located = problem.error(("controls",), error.reason)
-        raise ReducibleChain(error.reason, source=located.source, path=located.path, line=located.line) from None
     disc = stationary.discretization
     return _result(
         problem,
@@ -583,7 +615,7 @@ def solve_stationary(
         J=point.J,
         J_eps=point.J_eps,
         J_fine=fine_J,
-        fine_cells=int(np.prod(problem.discretization.fine_shape)),
+        fine_cells=fine_cells,
         mass_out=float(1.0 - stationary.volumes @ point.rho),
         min_density=float(np.min(point.rho)),
         steps_per_interval=0,
