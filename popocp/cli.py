@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import gc
-import itertools
 import os
 import sys
 import warnings
@@ -20,7 +19,7 @@ from pathlib import Path
 from typing import NoReturn
 
 from popocp._version import __version__
-from popocp.errors import SpecError, quote
+from popocp.errors import SpecError
 from popocp.optimize.registry import METHODS
 from popocp.spec.limits import MAX_ANIMATION_FRAMES
 from popocp.spec.validation import section_defaults
@@ -465,22 +464,18 @@ def _simulate(args) -> int:
 
 
 def _convergence(args) -> int:
-    from popocp.analysis.convergence import DEFAULT_CELLS, convergence
+    from popocp.analysis.convergence import DEFAULT_CELLS, check_grids, convergence
     from popocp.discretize.schemes import SCHEMES
     from popocp.io import replaceable, write_atomic, write_directory, write_json
 
     problem = _load(args)
     cells = args.cells or list(DEFAULT_CELLS)
-    if any(c < 1 for c in cells) or any(b <= a for a, b in itertools.pairwise(cells)):
-        raise SpecError("--cells must be positive and strictly increasing", source="command line")
+    schemes = args.schemes or list(SCHEMES)
+    check_grids(cells, schemes, ("--cells", "--schemes"))
     try:
         problem.with_settings({"discretization.cells": cells[-1]})  # the limits of the finest grid
     except SpecError as error:
         raise SpecError(f"{cells[-1]}: {error.reason}", source="--cells") from None
-    schemes = args.schemes or list(SCHEMES)
-    unknown = [s for s in schemes if s not in SCHEMES]
-    if unknown:
-        raise SpecError(f"unknown scheme {quote(unknown[0])} (allowed: {', '.join(SCHEMES)})", source="--schemes")
     directory = output_directory(args.output, Path("runs") / f"{problem.name}-convergence")
     replaceable(directory, "convergence.json")  # a directory in the way fails now, not after the study
     study = convergence(problem, cells, schemes, announce=_announce)

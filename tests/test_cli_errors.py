@@ -152,7 +152,10 @@ def test_guess_csv_with_wrong_row_count(tmp_path, capsys):
 def test_convergence_bad_cells(capsys):
     code, out, err = run(capsys, ["convergence", PAPER, "--cells", "100", "50"])
     assert code == 2 and out == ""
-    assert_one_error_line(err, "--cells must be positive and strictly increasing")
+    assert_one_error_line(err, "--cells: must be positive and strictly increasing (at least one), not [100, 50]")
+    code, out, err = run(capsys, ["convergence", PAPER, "--schemes", "upwind2"])
+    assert code == 2 and out == ""
+    assert_one_error_line(err, "--schemes: unknown scheme 'upwind2' (allowed: upwind1, upwind3, upwind5)")
 
 
 def test_mass_warning_is_one_line_before_the_error(tmp_path, capsys):

@@ -9,6 +9,8 @@ import pytest
 import popocp
 from popocp.analysis.convergence import ConvergenceRow
 
+from .conftest import ROOT
+
 
 def model_sequence(limit: float, constant: float, order: float, cells: list[int]) -> list[float]:
     """J_M = J* + C·M^(−p): the asymptotic error model that both formulas assume."""
@@ -46,6 +48,45 @@ def test_the_error_model_gives_its_order_and_limit_to_round_off(order, constant)
     # with the observed order the error in p enters through ∂/∂p [ΔJ/(2^p − 1)] = −ΔJ·ln2·2^p/(2^p − 1)²
     slope = smallest * math.log(2) * 2**order / (2**order - 1) ** 2
     assert popocp.richardson(values, orders[-1]) == pytest.approx(1.4, abs=rounding + slope * order_error)
+
+
+@pytest.mark.parametrize("ratio", [3, 4])
+def test_other_refinement_ratios_give_the_order_and_the_limit(ratio):
+    """J_M = 1 + M^-p on M, rM, r²M, …: log base r, and Richardson with r^p − 1."""
+    cells = [8 * ratio**k for k in range(4)]
+    for order in (1.0, 2.0):
+        values = model_sequence(1.0, 1.0, order, cells)
+        orders = popocp.observed_order(values, cells)
+        assert orders[:2] == [None, None] and orders[2:] == pytest.approx([order, order], rel=1e-9)
+        assert popocp.richardson(values, orders[-1], ratio) == pytest.approx(1.0, abs=1e-12)
+
+
+def test_grids_not_refined_by_one_ratio_have_no_order():
+    """The reported defect: 16, 20, 24 cells (ratios 1.25 and 1.2) gave 'order 0.30' from log2 and a Richardson J
+    of 0.94 beside computed values of 0.62–0.73."""
+    values = model_sequence(1.0, 1.0, 2.0, [16, 20, 24, 30])
+    assert popocp.observed_order(values, [16, 20, 24, 30]) == [None, None, None, None]
+    on_one_ratio = [*values[:2], 1.0 + 25**-2.0]  # 16, 20, 25: both ratios 1.25
+    assert popocp.observed_order(on_one_ratio, [16, 20, 25])[2] == pytest.approx(2.0, rel=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("cells", "schemes", "message"),
+    [
+        ([], ["upwind1"], "cells: must be positive and strictly increasing (at least one), not []"),
+        ([16, 16], ["upwind1"], "cells: must be positive and strictly increasing"),
+        ([16, 32.0], ["upwind1"], "cells: the cell counts must be whole numbers, not [16, 32.0]"),
+        ("16", ["upwind1"], "cells: the cell counts must be whole numbers"),
+        ([16], [], "schemes: give one scheme or more, as a list"),
+        ([16], "upwind1", "schemes: give one scheme or more, as a list"),
+        ([16], ["upwind9"], "schemes: unknown scheme 'upwind9'"),
+    ],
+)
+def test_the_api_refuses_bad_grids_in_one_line_before_solving(cells, schemes, message):
+    problem = popocp.load(ROOT / "problems" / "milutinovic_lima_2006.yaml")
+    with pytest.raises(popocp.SpecError) as caught:
+        popocp.convergence(problem, cells=cells, schemes=schemes)
+    assert message in str(caught.value) and "\n" not in str(caught.value)
 
 
 def test_equal_values_have_no_order():

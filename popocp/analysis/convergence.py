@@ -1,18 +1,22 @@
 """Grid convergence of J: re-optimised on every grid, and for one fixed control.
 
-For a sequence of grids refined by 2, the observed order is
-``p = log2(|J_M − J_{M/2}| / |J_{2M} − J_M|)`` and the Richardson estimate of
-the grid-converged value is ``J_{2M} + (J_{2M} − J_M) / (2^p − 1)``.
+For three grids refined by the same ratio r (M/r, M and rM cells; r = 2 by default), the observed
+order is ``p = log(|J_M − J_{M/r}| / |J_{rM} − J_M|) / log r`` and the Richardson estimate of the
+grid-converged value is ``J_{rM} + (J_{rM} − J_M) / (r^p − 1)``. Grids that are not refined by one
+ratio have no observed order.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
+from popocp.discretize.schemes import SCHEMES
+from popocp.errors import SpecError, quote, whole_number
 from popocp.optimize.solve import evaluate, solve
 from popocp.spec.problem import Problem
 
@@ -36,46 +40,78 @@ class ConvergenceRow:
     order_reference_control: float | None = None
 
 
-def observed_order(values: Sequence[float]) -> list[float | None]:
-    """Observed order for every third value of a sequence on grids refined by 2.
+def observed_order(values: Sequence[float], cells: Sequence[int] | None = None) -> list[float | None]:
+    """Observed order for every third value of a sequence of grids.
 
     Parameters
     ----------
     values
-        J on grids with M, 2M, 4M, ... cells.
+        J on the grids.
+    cells
+        Their cell counts; default: each twice the previous (M, 2M, 4M, …).
 
     Returns
     -------
     list of float or None
-        ``p_i = log2(|J_{i-1} − J_{i-2}| / |J_i − J_{i-1}|)``; None for the first two values and wherever
-        a difference is zero or does not shrink.
+        ``p_i = log(|J_{i-1} − J_{i-2}| / |J_i − J_{i-1}|) / log r`` where the three grids are refined by one
+        ratio ``r = cells_i / cells_{i-1} = cells_{i-1} / cells_{i-2}``; None for the first two values, where the
+        ratios differ, and wherever a difference is zero or does not shrink.
     """
     orders: list[float | None] = [None] * len(values)
     for i in range(2, len(values)):
+        ratio = 2.0 if cells is None else _common_ratio(cells[i - 2], cells[i - 1], cells[i])
         coarse, middle = values[i - 1] - values[i - 2], values[i] - values[i - 1]
-        if coarse != 0 and middle != 0 and abs(middle) < abs(coarse):
-            orders[i] = math.log2(abs(coarse) / abs(middle))
+        if ratio is not None and coarse != 0 and middle != 0 and abs(middle) < abs(coarse):
+            orders[i] = math.log2(abs(coarse) / abs(middle)) / math.log2(ratio)
     return orders
 
 
-def richardson(values: Sequence[float], order: float | None) -> float | None:
+def _common_ratio(coarse: int, middle: int, fine: int) -> float | None:
+    """``fine / middle`` if it equals ``middle / coarse`` exactly (``coarse · fine = middle²``), else None."""
+    return fine / middle if coarse * fine == middle * middle else None
+
+
+def richardson(values: Sequence[float], order: float | None, ratio: float = 2.0) -> float | None:
     """Richardson extrapolation from the last two values with the given order.
 
     Parameters
     ----------
     values
-        J on grids refined by 2.
+        J on the grids.
     order
         The order p, e.g. the last of :func:`observed_order`.
+    ratio
+        The refinement r of the last grid over the one before it.
 
     Returns
     -------
     float or None
-        ``J_n + (J_n − J_{n-1}) / (2^p − 1)``; None without an order or with fewer than two values.
+        ``J_n + (J_n − J_{n-1}) / (r^p − 1)``; None without an order or with fewer than two values.
     """
     if order is None or len(values) < 2:
         return None
-    return values[-1] + (values[-1] - values[-2]) / (2.0**order - 1.0)
+    return values[-1] + (values[-1] - values[-2]) / (ratio**order - 1.0)
+
+
+def check_grids(cells: Sequence[int], schemes: Sequence[str], where: tuple[str, str] = ("cells", "schemes")) -> None:
+    """Refuse cell counts that are not whole, positive and strictly increasing, and unknown or no schemes.
+
+    ``where`` names the two in the error (the CLI's flags, or the arguments of :func:`convergence`).
+
+    Raises
+    ------
+    SpecError
+        One line, naming ``where[0]`` or ``where[1]``.
+    """
+    if isinstance(cells, str | bytes) or not all(whole_number(c) for c in cells):
+        raise SpecError(f"the cell counts must be whole numbers, not {quote(cells)}", source=where[0])
+    if not cells or any(c < 1 for c in cells) or any(b <= a for a, b in itertools.pairwise(cells)):
+        raise SpecError(f"must be positive and strictly increasing (at least one), not {list(cells)}", source=where[0])
+    if isinstance(schemes, str) or not schemes:
+        raise SpecError(f"give one scheme or more, as a list (allowed: {', '.join(SCHEMES)})", source=where[1])
+    unknown = [s for s in schemes if s not in SCHEMES]
+    if unknown:
+        raise SpecError(f"unknown scheme {quote(unknown[0])} (allowed: {', '.join(SCHEMES)})", source=where[1])
 
 
 def convergence(
@@ -92,7 +128,8 @@ def convergence(
     problem
         The spec; its multi-start settings are used on the first grid only.
     cells
-        Increasing cell counts, ideally each twice the previous.
+        Strictly increasing cell counts; the observed orders need three grids refined by one ratio
+        (each twice the previous, say).
     schemes
         Scheme names.
     reference_controls
@@ -105,7 +142,13 @@ def convergence(
     -------
     ConvergenceStudy
         One row per scheme and grid, with the observed orders.
+
+    Raises
+    ------
+    SpecError
+        For cell counts or schemes that :func:`check_grids` refuses.
     """
+    check_grids(cells, schemes)
     rows: list[ConvergenceRow] = []
     optima: dict[tuple[str, int], np.ndarray] = {}
     variants: dict[tuple[str, int], Problem] = {}
@@ -138,8 +181,8 @@ def convergence(
     for scheme in schemes:
         mine = [r for r in rows if r.scheme == scheme]
         reference = [evaluate(variants[(scheme, r.cells)], reference_controls).J for r in mine]
-        orders = observed_order([r.J for r in mine])
-        reference_orders = observed_order(reference)
+        orders = observed_order([r.J for r in mine], cells)
+        reference_orders = observed_order(reference, cells)
         for row, ref, p, q in zip(mine, reference, orders, reference_orders):
             finished.append(
                 ConvergenceRow(**{**row.__dict__, "J_reference_control": ref, "order": p, "order_reference_control": q})
@@ -167,7 +210,7 @@ class ConvergenceStudy:
         mine = self.of(scheme)
         values = [r.J_reference_control if reference else r.J for r in mine]
         order = (mine[-1].order_reference_control if reference else mine[-1].order) if mine else None
-        return richardson(values, order)
+        return richardson(values, order, mine[-1].cells / mine[-2].cells if len(mine) > 1 else 2.0)
 
     def summary(self) -> dict:
         """The content of ``convergence.json``."""
