@@ -100,6 +100,22 @@ def test_bad_diffusion(value, wanted):
     assert wanted in error.reason
 
 
+@pytest.mark.parametrize(
+    ("value", "wanted"),
+    [
+        ("x - 2.5", "an initial density must be >= 0 (got -2.5 at x = 0)"),
+        (-1, "an initial density must be >= 0 (got -1 at x = 0)"),
+    ],
+)
+def test_a_negative_initial_density_is_refused(value, wanted):
+    """It was a warning about the mass, then a solve and a Monte Carlo of densities no robots can have."""
+    data = paper()
+    data["states"][2]["initial"] = value
+    error = spec_error(data)
+    assert error.path == "states[2].initial"
+    assert wanted in error.reason
+
+
 def test_diffusion_not_finite_between_the_samples():
     setting = "states[0].diffusion=sqrt(-1) if 2.5 < x < 2.501 else 0.1"
     with pytest.raises(SpecError) as info:

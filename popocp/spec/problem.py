@@ -670,7 +670,7 @@ def build_problem(data: Any, source: str = "<spec>", lines: Mapping[Path_, int] 
             State(
                 name=item["name"],
                 velocity=velocity(("states", i, "velocity"), item["velocity"]),
-                initial=expression(("states", i, "initial"), item.get("initial", 0)),
+                initial=expression(("states", i, "initial"), item.get("initial", 0), "an initial density"),
                 weight=expression(("states", i, "weight"), item.get("weight", 0)),
                 diffusion=_noise(
                     expression(("states", i, "diffusion"), item["diffusion"], "diffusion")
