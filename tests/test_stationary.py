@@ -189,6 +189,21 @@ def test_evaluate_of_a_stationary_design_is_its_stationary_density():
     assert fine.J == stationary_problem(problem, problem.discretization.fine_shape).at(U).J
 
 
+def test_compare_and_an_indirect_sweep_refuse_a_stationary_design_before_solving(tmp_path, capsys):
+    """compare ran the whole direct solve first; the sweep said '2 cases, all valid' and made two error rows."""
+    problem = coverage(12)
+    with pytest.raises(SpecError, match="compare solves by both methods") as caught:
+        popocp.compare(problem)
+    assert caught.value.path == "horizon"
+    pytest.importorskip("distributed")
+    settings = ["--set", "discretization.cells=12", "--vary", "epsilon=1e-3,1e-2", "--workers", "1"]
+    code = cli.main(["sweep", str(COVERAGE), *settings, "--method", "indirect", "-o", str(tmp_path / "s")])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.splitlines()) == 1
+    assert "case 0 (epsilon=0.001): horizon: stationary is solved by the direct method" in err
+    assert not (tmp_path / "s").exists()
+
+
 def test_cli_check_refuses_a_stationary_result(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("MPLBACKEND", "Agg")
     controls = tmp_path / "controls.csv"

@@ -11,11 +11,12 @@ import numpy as np
 
 from popocp import io
 from popocp._version import __version__
+from popocp.errors import SpecError
 from popocp.io import file_hashes, write_directory, write_json
 from popocp.optimize.registry import METHODS
 from popocp.optimize.result import Result
 from popocp.optimize.solve import solve
-from popocp.spec.problem import Problem
+from popocp.spec.problem import STATIONARY, Problem
 
 #: Relative J^ε difference below which the two methods count as having found the same optimum.
 SAME_OPTIMUM_RTOL = 1e-3
@@ -194,5 +195,17 @@ def compare(problem: Problem, announce: Callable[[str], None] | None = None) -> 
     Returns
     -------
     Comparison
+
+    Raises
+    ------
+    SpecError
+        For a ``horizon: stationary`` design, which only the direct method solves, before either solve.
     """
+    if problem.stationary:
+        raise SpecError(
+            f"compare solves by both methods ({', '.join(METHODS)}); horizon: {STATIONARY} has the direct "
+            "one only (popocp solve)",
+            source=problem.source,
+            path="horizon",
+        )
     return Comparison(**{method: solve(problem, method, announce=announce) for method in METHODS})

@@ -17,7 +17,7 @@ import numpy as np
 from popocp.discretize.schemes import SCHEMES
 from popocp.errors import SpecError
 from popocp.optimize import registry
-from popocp.optimize.direct.base import Transcription
+from popocp.optimize.direct.base import NLPSolver, Transcription
 from popocp.optimize.indirect import NCGOptions, projected_ncg
 from popocp.optimize.reduced import ReducedProblem
 from popocp.optimize.result import Result, Start
@@ -79,21 +79,50 @@ def reduced_problem(problem: Problem, cells: int | tuple[int, ...] | None = None
     return ReducedProblem(disc, problem.intervals, problem.horizon, problem.objective.on(disc, problem.interval), steps)
 
 
-def check_discretization(problem: Problem) -> None:
-    """Refuse ``problem`` where its solve would, on its grid, before anything is built or solved.
+def check_discretization(problem: Problem, method: str = "direct") -> None:
+    """Refuse ``problem`` where its solve by ``method`` would, on its grid, before anything is built or solved.
 
     A sweep runs this on every case first. It discretises the spec (whose arrays must be finite), and for a
-    finite horizon checks the RK4 steps and the diffusion's half step as :func:`reduced_problem` does.
+    finite horizon checks the RK4 steps and the diffusion's half step as :func:`reduced_problem` does; a
+    stationary design, the method and NLP solver as :func:`check_stationary_method` does.
 
     Raises
     ------
     SpecError
-        As :func:`reduced_problem` (or :meth:`Problem.discretize` for a stationary design).
+        As :func:`reduced_problem` (or :meth:`Problem.discretize` and :func:`check_stationary_method` for a
+        stationary design).
     """
     if problem.stationary:
+        check_stationary_method(problem, method)
         problem.discretize()
     else:
         _discretized(problem, None)
+
+
+def check_stationary_method(problem: Problem, method: str) -> NLPSolver:
+    """The NLP solver of a ``horizon: stationary`` design, if ``method`` and the spec's solver can solve it.
+
+    Raises
+    ------
+    SpecError
+        At ``horizon`` for a method other than the direct one, at ``solver.name`` for a solver that needs the
+        stage structure of an optimal control problem.
+    """
+    if method != "direct":
+        raise SpecError(
+            f"{STATIONARY} is solved by the direct method (Ipopt on the constant controls), not {method!r}",
+            source=problem.source,
+            path="horizon",
+        )
+    nlp = registry.nlp_solver(problem.solver.name)
+    if nlp.needs_stages:
+        raise SpecError(
+            f"{nlp.label} needs the stage structure of an optimal control problem; horizon: "
+            f"{STATIONARY} has none (use solver.name: ipopt)",
+            source=problem.source,
+            path="solver.name",
+        )
+    return nlp
 
 
 def _discretized(problem: Problem, cells: int | tuple[int, ...] | None) -> tuple[Discretization, int]:
@@ -570,20 +599,7 @@ def solve_stationary(
         For the indirect method or a solver that needs stages, or where the chain is reducible
         (:class:`~popocp.optimize.stationary.ReducibleChain`).
     """
-    if method != "direct":
-        raise SpecError(
-            f"{STATIONARY} is solved by the direct method (Ipopt on the constant controls), not {method!r}",
-            source=problem.source,
-            path="horizon",
-        )
-    nlp = registry.nlp_solver(problem.solver.name)
-    if nlp.needs_stages:
-        raise SpecError(
-            f"{nlp.label} needs the stage structure of an optimal control problem; horizon: "
-            f"{STATIONARY} has none (use solver.name: ipopt)",
-            source=problem.source,
-            path="solver.name",
-        )
+    nlp = check_stationary_method(problem, method)
     clock = time.perf_counter()
     stationary = stationary_problem(problem)
     given = None if guess is None else np.asarray(guess, dtype=float).reshape(1, -1)

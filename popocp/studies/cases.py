@@ -182,7 +182,7 @@ def build_cases(base: Problem, settings: Sequence[Mapping[str, Any]], run: Mappi
         case = Case(index, values, base, "")
         try:
             problem = base.with_settings(values)
-            check_discretization(problem)
+            check_discretization(problem, run["method"])
         except SpecError as error:
             where = f"{error.path}: " if error.path else ""
             raise SpecError(f"{case.label}: {where}{error.reason}", source=error.source, line=error.line) from None
