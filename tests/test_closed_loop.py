@@ -191,6 +191,26 @@ def test_bad_input_exits_2(tmp_path, capsys, arguments, message):
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.parametrize(
+    "setting, message",
+    [
+        (
+            "closed_loop.disturbances={speed_factor: {nosuch: 2}}",
+            "closed_loop.disturbances.speed_factor.nosuch: unknown state 'nosuch'",
+        ),
+        ("closed_loop.disturbances={initial_shift: [1, 2]}", "closed_loop.disturbances.initial_shift: give one shift"),
+        ("closed_loop.replan_every=1000", "closed_loop.replan_every: must be from 1 to the 100 intervals (got 1000)"),
+        ("closed_loop.robots=0", "closed_loop.robots: 0 is less than the minimum of 1"),  # the schema
+    ],
+)
+def test_a_bad_setting_of_the_spec_section_is_named_in_the_spec(tmp_path, capsys, setting, message):
+    """They were blamed on --disturb, or on 'closed loop', flags and arguments that were not given."""
+    assert main(["closed-loop", str(PAPER_SPEC), "--set", setting, "-o", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"popocp: error: {PAPER_SPEC}:") and message in err[0]
+    assert not (tmp_path / "x").exists()
+
+
 def test_a_stationary_design_has_no_closed_loop(tmp_path, capsys):
     spec = PAPER_SPEC.parent / "stationary_coverage.yaml"
     assert main(["closed-loop", str(spec), "--replan-every", "1", "-o", str(tmp_path / "x")]) == 2

@@ -38,7 +38,8 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -368,6 +369,15 @@ def closed_loop(
         key: int(value) if isinstance(value, float) and value.is_integer() else value
         for key, value in {**section_defaults("popocp.spec", "closed_loop"), **problem.closed_loop}.items()
     }
+    given = {
+        "robots": robots,
+        "replicas": replicas,
+        "seed": seed,
+        "replan_every": replan_every,
+        "observe": observe,
+        "estimate": estimate,
+    }
+    from_spec = {key for key, value in given.items() if value is None and key in problem.closed_loop}
     robots = spec["robots"] if robots is None else robots
     replicas = spec["replicas"] if replicas is None else replicas
     seed = spec["seed"] if seed is None else seed
@@ -387,11 +397,15 @@ def closed_loop(
         disturbances = items
     if not isinstance(disturbances, Disturbances):
         pairs = [f"{k}={v}" for k, v in _flat(spec.get("disturbances", {}))]
+        if pairs:  # the spec's own, checked alone first, so that an error in them names the spec
+            with _blaming_the_spec(problem, ("disturbances",), None):
+                parse_disturbances(problem, pairs)
         pairs += (
             [f"{k}={v}" for k, v in _flat(disturbances)] if isinstance(disturbances, Mapping) else list(disturbances)
         )
         disturbances = parse_disturbances(problem, pairs)
-    check_settings(problem, robots, replicas, replan_every, seed, observe, estimate)
+    with _blaming_the_spec(problem, (), from_spec):
+        check_settings(problem, robots, replicas, replan_every, seed, observe, estimate)
     workers = check_workers(1 if workers is None and scheduler is None else workers, scheduler, source="closed loop")
     if workers is not None:  # a local worker per replica at most: the others would have nothing to do
         workers = min(workers, replicas)
@@ -755,6 +769,19 @@ def shortest_displacements(problem: Problem, displacements: np.ndarray) -> np.nd
             length = high - low
             displacements[:, axis] = (displacements[:, axis] + length / 2) % length - length / 2
     return displacements
+
+
+@contextmanager
+def _blaming_the_spec(problem: Problem, prefix: tuple[str, ...], keys: set[str] | None) -> Iterator[None]:
+    """Re-raise a :class:`SpecError` about a setting that came from the spec's ``closed_loop`` section as an
+    error at its key and line there (``closed_loop.<prefix>.<path>``): those of ``keys``, or any if None."""
+    try:
+        yield
+    except SpecError as error:
+        path = tuple(error.path.split(".")) if error.path else ()
+        if keys is not None and (not path or path[0] not in keys):
+            raise
+        raise problem.error(("closed_loop", *prefix, *path), error.reason) from None
 
 
 def check_settings(
