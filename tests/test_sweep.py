@@ -96,6 +96,9 @@ def test_values_ranges_and_yaml_lists_are_parsed():
         ("epsilon=0:1:0", "N must be from 1"),
         ("epsilon=0:1:3:log", "positive ends"),
         ("epsilon=[1,", "cannot read the values"),
+        # a range with a wrong N or mode was one YAML string, refused later as 'must be number, got str'
+        ("epsilon=1e-3:1e-1:2.5", r"a range is START:STOP:N\[:log\] with N a whole number \(got N = '2.5'\)"),
+        ("epsilon=1e-3:1e-1:3:lin", r"its fourth part can only be log \(got 'lin'\)"),
     ):
         with pytest.raises(SpecError, match=reason):
             parse_variation(bad)

@@ -100,6 +100,7 @@ def parse_variation(text: str) -> Variation:
     found = _RANGE.fullmatch(values)
     if found:
         return _range(key, found)
+    _refuse_a_malformed_range(key, values)
     try:
         parsed = read_yaml(f"[{values}]", "--vary")[0]
     except SpecError as error:
@@ -109,6 +110,23 @@ def parse_variation(text: str) -> Variation:
     if len(parsed) > MAX_CASES:
         raise SpecError(f"{quote(key)} has {len(parsed):,} values, above {MAX_CASES:,} (the limit)", source="--vary")
     return Variation(key, tuple(parsed))
+
+
+def _refuse_a_malformed_range(key: str, values: str) -> None:
+    """Refuse what starts as a range, ``START:STOP:…`` with numbers as the ends, but has a wrong N or mode (it would
+    otherwise be read as one YAML string and fail at the key's type, with no word of the range)."""
+    parts = [part.strip() for part in values.split(":")]
+    if "," in values or len(parts) not in (3, 4) or not all(re.fullmatch(_NUMBER, p) for p in parts[:2]):
+        return
+    if not re.fullmatch(r"\d+", parts[2]):
+        raise SpecError(
+            f"{quote(key)}: a range is START:STOP:N[:log] with N a whole number (got N = {quote(parts[2])})",
+            source="--vary",
+        )
+    raise SpecError(
+        f"{quote(key)}: a range is START:STOP:N[:log]; its fourth part can only be log (got {quote(parts[3])})",
+        source="--vary",
+    )
 
 
 def _range(key: str, found: re.Match) -> Variation:
