@@ -6,6 +6,7 @@ Every case here fails while loading or validating, before any optimisation start
 from __future__ import annotations
 
 import copy
+import ctypes.util
 import errno
 import json
 import os
@@ -217,13 +218,51 @@ def test_convergence_repeated_cells_and_unknown_scheme_fail_before_solving(capsy
     assert_one_error_line(err, "unknown scheme 'bogus'", "upwind5")
 
 
-def test_an_ipopt_option_ipopt_rejects_is_one_line(tmp_path, capsys):
-    code, _, err = run(
-        capsys,
-        ["solve", str(PAPER), "--quiet", "-o", str(tmp_path / "r"), *COARSE, "--set", "solver.ipopt.bogus_option=1"],
-    )
+HSL_MISSING = ctypes.util.find_library("hsl") is None
+
+
+@pytest.mark.parametrize(
+    ("setting", "message"),
+    [
+        ("tol=abc", "solver.ipopt.tol: Ipopt expects a number, got 'abc'"),
+        ("max_iter=abc", "solver.ipopt.max_iter: Ipopt expects a whole number, got 'abc'"),
+        ("max_cpu_time=abc", "solver.ipopt.max_cpu_time: Ipopt expects a number, got 'abc'"),
+        ("mu_strategy=7", "solver.ipopt.mu_strategy: Ipopt expects a string, got 7"),
+        ("mu_strategy=bogus", "solver.ipopt.mu_strategy: Ipopt refuses 'bogus' (allowed: monotone, adaptive)"),
+        ("max_iter=-1", "solver.ipopt.max_iter: Ipopt refuses -1 (allowed: 0 <= value <= +inf)"),
+        ("bogus_option=1", "solver.ipopt.bogus_option: Ipopt has no such option"),
+        (
+            "nlp_scaling_method=user-scaling",  # casadi gives Ipopt no scaling: Invalid_Option when the solve starts
+            (
+                "solver.ipopt.nlp_scaling_method: Ipopt refused 'user-scaling' when the solve started (status "
+                "Invalid_Option: User scaling chosen, but get_scaling_parameters returned false.)"
+            ),
+        ),
+        pytest.param(
+            "linear_solver=ma57",
+            "solver.ipopt.linear_solver: Ipopt refused 'ma57' when the solve started (status Invalid_Option: libhsl",
+            marks=pytest.mark.skipif(not HSL_MISSING, reason="the HSL solvers are installed here"),
+        ),
+    ],
+)
+def test_an_ipopt_option_ipopt_refuses_is_one_line_before_the_solve(tmp_path, capfd, setting, message):
+    """Such an option was a traceback (a value of the wrong type), a result with garbage iterations
+    (Invalid_Option) or Ipopt's documentation of the option on stdout before the error line."""
+    out = tmp_path / "r"
+    code = cli.main(["solve", str(PAPER), "--no-figures", "-o", str(out), *COARSE, "--set", f"solver.ipopt.{setting}"])
+    captured = capfd.readouterr()  # at the file descriptors: what Ipopt prints would be here too
     assert code == 2
-    assert_one_error_line(err, "solver.ipopt", "Ipopt rejected")
+    assert_one_error_line(captured.err, f"{PAPER}:", f": {message}")
+    assert captured.out == ""  # no start announced, none of Ipopt's printout
+    assert not out.exists()
+
+
+def test_an_option_given_in_solver_options_is_named_there(tmp_path, capsys):
+    spec = write_spec(tmp_path, lambda data: data.setdefault("solver", {}).update(options={"tol": "abc"}))
+    code, out, err = run(capsys, ["solve", spec, "--quiet", "--no-figures", "-o", tmp_path / "r", *COARSE])
+    assert code == 2 and out == ""
+    assert_one_error_line(err, f"{spec}:", "solver.options.tol: Ipopt expects a number, got 'abc'")
+    assert not (tmp_path / "r").exists()
 
 
 def test_output_onto_an_existing_file_is_one_line(tmp_path, capsys):

@@ -44,12 +44,12 @@ def test_fatrop_multipliers_are_ipopts_and_the_discrete_adjoint(solutions):
 
 def test_fatrop_option_errors_and_the_reduced_transcription():
     problem = two_state_problem(cells=8, intervals=3)
-    with pytest.raises(SpecError, match=r"fatrop rejected the options: .*mu_strategy") as info:
+    with pytest.raises(SpecError, match="fatrop does not support this option") as info:
         popocp.solve(
             problem.with_settings({**SHOOTING, "solver.name": "fatrop", "solver.options.mu_strategy": "adaptive"}),
             multistart=False,
         )
-    assert info.value.path == "solver.options"
+    assert info.value.path == "solver.options.mu_strategy"
     with pytest.raises(SpecError, match="stage structure") as info:
         popocp.solve(problem.with_settings({"solver.name": "fatrop"}), multistart=False)
     assert info.value.path == "solver.name"

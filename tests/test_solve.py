@@ -185,6 +185,35 @@ def test_ipopt_options_read_numbers_written_without_a_dot():
     assert options["ipopt.mu_strategy"] == "adaptive"
 
 
+def test_ipopt_counts_no_iterations_where_it_stopped_before_its_first():
+    """casadi leaves iter_count unset where Ipopt returns before iteration 0: -1253159120 was reported once."""
+    import casadi as ca
+
+    from popocp.optimize.direct.base import Ipopt, summarise
+
+    x = ca.MX.sym("x")
+    for user, expected_status in (({}, "Solve_Succeeded"), ({"nlp_scaling_method": "user-scaling"}, "Invalid_Option")):
+        nlpsol = ca.nlpsol("t", "ipopt", {"x": x, "f": (x - 1) ** 4}, Ipopt().options(user, verbose=False))
+        nlpsol(x0=5)
+        status, _, iterations, stats = summarise(nlpsol, Ipopt())
+        assert status == expected_status
+        recorded = nlpsol.stats().get("iterations", {"obj": [None]})["obj"]  # one entry per iteration from 0
+        assert iterations == stats["iter_count"] == len(recorded) - 1
+    assert iterations == 0  # the Invalid_Option one
+
+
+def test_an_option_ipopt_refuses_when_the_solve_starts_is_a_spec_error_without_the_check():
+    """A transcription called directly (not through popocp.solve, which checks the options first)."""
+    from popocp.optimize.direct.base import Ipopt
+    from popocp.optimize.direct.reduced_space import ReducedSpace
+
+    problem = two_state_problem(cells=8, intervals=3)
+    guess = np.full((problem.intervals, problem.model.n_controls), 0.5)
+    with pytest.raises(popocp.SpecError, match=r"Ipopt refused an option when the solve started") as info:
+        ReducedSpace().solve(reduced_problem(problem), guess, Ipopt(), {"nlp_scaling_method": "user-scaling"}, False)
+    assert info.value.path == "solver.ipopt"
+
+
 def test_an_ipopt_opt_file_in_the_current_directory_is_not_read(tmp_path, monkeypatch):
     """Ipopt read ./ipopt.opt, so a file there could change the solve or make Ipopt write a file."""
     monkeypatch.chdir(tmp_path)

@@ -275,7 +275,9 @@ def test_a_failing_case_is_a_row_with_its_message_and_the_exit_code_is_1(capsys,
     good, bad, rejected = rows(tmp_path)
     assert good["status"] == "Solve_Succeeded" and good["success"] and (tmp_path / good["directory"]).is_dir()
     assert (
-        bad["status"] == "error" and bad["success"] is False and "No such IPOPT option: bogus_option" in bad["message"]
+        bad["status"] == "error"
+        and bad["success"] is False
+        and "solver.ipopt.bogus_option: Ipopt has no such option" in bad["message"]
     )
     assert PAPER_SPEC.name in bad["message"]  # on a worker as in one process: the option came from the spec
     assert not (tmp_path / bad["directory"]).exists()

@@ -16,7 +16,7 @@ import numpy as np
 
 from popocp.errors import SpecError
 from popocp.optimize import registry
-from popocp.optimize.direct.base import Transcription
+from popocp.optimize.direct.base import NLPSolver, Transcription, check_options
 from popocp.optimize.indirect import NCGOptions, projected_ncg
 from popocp.optimize.reduced import ReducedProblem
 from popocp.optimize.result import Result, Start
@@ -93,6 +93,24 @@ def check_discretization(problem: Problem) -> None:
         problem.discretize()
     else:
         _discretized(problem, None)
+
+
+def check_solver_options(problem: Problem, solver: NLPSolver) -> None:
+    """Refuse the spec's options for the NLP solver ``solver`` that it refuses, before anything is solved.
+
+    Raises
+    ------
+    SpecError
+        As :func:`~popocp.optimize.direct.base.check_options`, at the option's key in the spec
+        (``solver.options.NAME`` where the spec gives it there, else ``solver.ipopt.NAME`` for Ipopt).
+    """
+    try:
+        check_options(solver, problem.solver.options)
+    except SpecError as error:
+        name = error.path.removeprefix(f"{solver.spec_key}.")
+        given_as_options = name != error.path and name in problem.data.get("solver", {}).get("options", {})
+        path = ("solver", "options", name) if given_as_options else tuple(error.path.split("."))
+        raise problem.error(path, error.reason) from None
 
 
 def _discretized(problem: Problem, cells: int | tuple[int, ...] | None) -> tuple[Discretization, int]:
@@ -519,6 +537,7 @@ def solve_stationary(
             source=problem.source,
             path="solver.name",
         )
+    check_solver_options(problem, nlp)
     clock = time.perf_counter()
     stationary = stationary_problem(problem)
     given = None if guess is None else np.asarray(guess, dtype=float).reshape(1, -1)
@@ -627,6 +646,7 @@ def _solver(
             source=problem.source,
             path="solver.name",
         )
+    check_solver_options(problem, nlp)
     presolve = problem.transcription.presolve
     user = problem.solver.options
     if presolve == "none":

@@ -338,7 +338,7 @@ def solve_nlp(
     lower, upper = model.control_lower, model.control_upper
     result = run_solver(nlpsol, solver, x0=np.clip(guess.ravel(), lower, upper), lbx=lower, ubx=upper)
     controls = np.clip(np.asarray(result["x"]).ravel(), lower, upper)
-    status, success, iterations, stats = summarise(nlpsol)
+    status, success, iterations, stats = summarise(nlpsol, solver)
     return Solution(
         controls.reshape(shape),
         status,

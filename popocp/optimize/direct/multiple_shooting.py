@@ -9,7 +9,7 @@ import casadi as ca
 import numpy as np
 
 from popocp.discretize.operators import casadi_interval_map
-from popocp.optimize.direct.base import NLPSolver, make_solver, run_solver, summarise
+from popocp.optimize.direct.base import NLPSolver, make_solver, run_solver, stage_structure, summarise
 from popocp.optimize.reduced import ReducedProblem
 from popocp.optimize.solution import Solution
 
@@ -51,13 +51,7 @@ class MultipleShooting:
         sign = 1.0
         if solver.needs_stages:  # x_{k+1} − F(x_k, u_k) = 0: the negated defects, and negated multipliers
             sign = -1.0
-            nlp_options.update(
-                structure_detection="manual",
-                N=intervals,
-                nx=[0] + [size] * intervals,
-                nu=[n_controls] * intervals + [0],
-                ng=[0] * (intervals + 1),
-            )
+            nlp_options.update(stage_structure(intervals, size, n_controls))
         nlpsol = make_solver(
             "popocp_multiple_shooting",
             solver,
@@ -73,5 +67,5 @@ class MultipleShooting:
         optimum = np.asarray(solution["x"]).reshape(intervals, n_controls + size)
         result_controls = np.clip(optimum[:, :n_controls], disc.model.control_lower, disc.model.control_upper)
         multipliers = sign * np.asarray(solution["lam_g"]).reshape(intervals, size)
-        status, success, iterations, stats = summarise(nlpsol)
+        status, success, iterations, stats = summarise(nlpsol, solver)
         return Solution(result_controls, status, success, iterations, multipliers, solver.name, stats)

@@ -106,6 +106,6 @@ class ReducedSpace:
             nlpsol, solver, x0=np.clip(guess, lower.reshape(shape), upper.reshape(shape)).ravel(), lbx=lower, ubx=upper
         )
         controls = np.clip(np.asarray(solution["x"]).reshape(shape), lower.reshape(shape), upper.reshape(shape))
-        status, success, iterations, stats = summarise(nlpsol)
+        status, success, iterations, stats = summarise(nlpsol, solver)
         multipliers = -problem.adjoint(controls)[1:]
         return Solution(controls, status, success, iterations, multipliers, "discrete adjoint", stats)
