@@ -439,9 +439,14 @@ def read_controls(path: str | Path, problem: Problem) -> np.ndarray:
 
     Raises
     ------
+    TypeError
+        If ``problem`` is not a :class:`~popocp.Problem`.
     SpecError
         Naming the file and line of the first mismatch.
     """
+    from popocp.spec.problem import checked_problem  # the problem module imports this one
+
+    problem = checked_problem(problem, "read_controls(path, problem)")
     return read_controls_csv(
         Path(path),
         problem.control_names,

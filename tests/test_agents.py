@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 import scipy.linalg
+import scipy.stats
 
 import popocp
 from popocp.analysis.agents import simulate
@@ -105,3 +106,78 @@ def test_robots_and_seed_of_the_wrong_type_are_refused(keywords):
     problem = two_state_problem(cells=10, intervals=4)
     with pytest.raises(TypeError, match="must be a whole number"):
         popocp.simulate(problem, problem.default_guess(), **keywords)
+
+
+@pytest.mark.parametrize("bins", [0, -3, 2.5, "16", True, (16, 16), [[4]]])
+def test_bins_must_be_one_positive_whole_number_on_an_interval(bins):
+    problem = two_state_problem(cells=10, intervals=4)
+    with pytest.raises(ValueError, match=r"^bins must be a positive integer \(got "):
+        simulate(problem, problem.default_guess(), robots=10, bins=bins)
+
+
+def test_bins_beyond_the_limit_are_refused_before_anything_is_allocated():
+    """bins=10**9 allocated 7.45 GiB of bin edges (a MemoryError) before any check."""
+    import tracemalloc
+
+    from popocp.spec.limits import MAX_HISTOGRAM_BINS
+
+    problem = two_state_problem(cells=10, intervals=4)
+    tracemalloc.start()
+    try:
+        with pytest.raises(ValueError) as caught:
+            simulate(problem, problem.default_guess(), robots=10, bins=10**9)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert str(caught.value) == (
+        f"bins = 1000000000 make 1,000,000,000 histogram bins, more than {MAX_HISTOGRAM_BINS:,} (the limit): "
+        "choose fewer"
+    )
+    assert peak < 10_000_000
+    with pytest.raises(ValueError, match="the limit"):
+        simulate(problem, problem.default_guess(), robots=10, bins=MAX_HISTOGRAM_BINS + 1)
+    run = simulate(problem, problem.default_guess(), robots=10, bins=np.int64(7))
+    assert run.snapshots[0].histogram.shape == (2, 7)
+
+
+def few_robots(robots: int) -> popocp.AgentSimulation:
+    """A run of a few robots whose terminal values differ: all jump to b, whose weight varies along x, at random
+    times (a → b at the largest rate, never back)."""
+    problem = two_state_problem(cells=20)
+    run = simulate(problem, np.tile([2.0, 0.0], (problem.intervals, 1)), robots=robots, seed=2)
+    assert run.standard_error > 0
+    return run
+
+
+@pytest.mark.parametrize("robots", [2, 3, 5])
+def test_a_few_robots_get_students_t_intervals(robots):
+    """The intervals used the normal 1.96 and 2.576 for any N: with 2 robots 6.5 and 25 times too narrow."""
+    run = few_robots(robots)
+    summary = run.summary()
+    for level, key in ((0.95, "ci95"), (0.99, "ci99")):
+        half = scipy.stats.t.ppf(0.5 + level / 2, robots - 1) * run.standard_error
+        np.testing.assert_allclose(run.confidence_interval(level), [run.J_mc - half, run.J_mc + half], rtol=1e-12)
+        np.testing.assert_allclose(summary[key], [run.J_mc - half, run.J_mc + half], rtol=1e-12)
+    half95 = scipy.stats.t.ppf(0.975, robots - 1) * run.standard_error
+    assert f"J (robots)   {run.J_mc:.6f} ± {half95:.6f}  (95%" in run.text()
+
+
+def test_many_robots_get_the_normal_intervals_within_a_thousandth():
+    run = simulate(two_state_problem(cells=20), two_state_problem(cells=20).default_guess(), robots=20_000, seed=1)
+    for level in (0.95, 0.99):
+        low, high = run.confidence_interval(level)
+        z = scipy.stats.norm.ppf(0.5 + level / 2)
+        assert (high - low) / 2 == pytest.approx(z * run.standard_error, rel=1e-3)
+        assert (high - low) / 2 > z * run.standard_error  # t is wider than the normal, always
+
+
+def test_one_robot_has_an_interval_of_no_width():
+    run = simulate(two_state_problem(cells=20), two_state_problem(cells=20).default_guess(), robots=1, seed=2)
+    assert run.confidence_interval(0.99) == (run.J_mc, run.J_mc)
+
+
+@pytest.mark.parametrize("level", [0, 1, 95, -0.5, "0.95", None])
+def test_a_confidence_level_outside_zero_to_one_is_refused(level):
+    run = few_robots(2)
+    with pytest.raises(ValueError, match="the level must be a number between 0 and 1"):
+        run.confidence_interval(level)

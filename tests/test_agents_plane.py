@@ -109,11 +109,21 @@ def test_histogram_error_in_the_plane_falls_like_one_over_root_n():
     assert errors[-1] < 0.03
 
 
-@pytest.mark.parametrize("bins", [0, (16,), (16, 12, 2), 2.5, "16"])
+@pytest.mark.parametrize("bins", [0, (16,), (16, 12, 2), 2.5, "16", (16, True), (16, -1), np.array([[16, 12]])])
 def test_bad_bins_are_rejected(bins):
     problem = plane_problem()
     with pytest.raises(ValueError, match="bins must be a positive integer or a pair"):
         simulate(problem, np.zeros((problem.intervals, 2)), robots=10, bins=bins)
+
+
+def test_bins_of_both_axes_count_toward_the_limit_together():
+    """Bins in the plane had no bound: their histograms grow with bins_x × bins_y."""
+    problem = plane_problem()
+    with pytest.raises(ValueError) as caught:
+        simulate(problem, np.zeros((problem.intervals, 2)), robots=10, bins=(1001, 1000))
+    assert str(caught.value) == (
+        "bins = (1001, 1000) make 1,001,000 histogram bins, more than 1,000,000 (the limit): choose fewer"
+    )
 
 
 def test_a_swirl_along_the_boundary_loses_no_robot_and_keeps_its_stream_function():

@@ -6,7 +6,9 @@ from __future__ import annotations
 import ast
 import inspect
 import re
+import warnings
 
+import numpy as np
 import pytest
 
 import popocp
@@ -110,7 +112,104 @@ def test_settings_of_the_wrong_kind_are_one_line(settings, message):
 
 
 def test_numpy_numbers_in_settings_count_as_numbers():
-    import numpy as np
-
     problem = popocp.load(PAPER, {"discretization.cells": np.int64(50), "intervals": np.int32(20)})
     assert (problem.discretization.cells, problem.intervals) == (50, 20)
+
+
+# --------------------------------------------------------------------------- a Problem or a Result, of the right kind
+
+
+@pytest.fixture(scope="module")
+def small_problem() -> popocp.Problem:
+    return popocp.load(PAPER, ["discretization.cells=16", "intervals=10", "multistart.shifts=[]"])
+
+
+@pytest.fixture(scope="module")
+def small_result(small_problem) -> popocp.Result:
+    return popocp.solve(small_problem, "indirect", multistart=False)
+
+
+SCHEDULE = ROOT / "problems" / "paper_fig3_schedule.csv"
+
+
+@pytest.mark.parametrize(
+    "call, message",
+    [
+        (lambda: popocp.solve(str(PAPER)), "solve() takes a Problem (popocp.load(path)), not str"),
+        (lambda: popocp.evaluate(PAPER, None), "evaluate() takes a Problem (popocp.load(path)), not PosixPath"),
+        (lambda: popocp.compare(str(PAPER)), "compare() takes a Problem (popocp.load(path)), not str"),
+        (lambda: popocp.closed_loop(str(PAPER)), "closed_loop() takes a Problem (popocp.load(path)), not str"),
+        (
+            lambda: popocp.read_controls(SCHEDULE, "x"),
+            "read_controls(path, problem) takes a Problem (popocp.load(path)), not str",
+        ),
+        (
+            lambda: popocp.check(str(PAPER)),
+            "check() takes a Result (popocp.solve) or a Problem (popocp.load(path)) with its controls, not str",
+        ),
+        (
+            lambda: popocp.simulate({"robots": 5}),
+            "simulate() takes a Result (popocp.solve) or a Problem (popocp.load(path)) with its controls, not dict",
+        ),
+    ],
+)
+def test_an_entry_point_given_no_problem_says_what_it_takes(call, message):
+    """solve('spec.yaml') raised AttributeError: 'str' object has no attribute 'stationary' (and the others alike)."""
+    with pytest.raises(TypeError) as caught:
+        call()
+    assert str(caught.value) == message
+
+
+def test_compare_given_a_result_points_to_its_problem(small_result):
+    """compare(result) raised AttributeError: 'Result' object has no attribute 'discretize'."""
+    with pytest.raises(TypeError, match=r"^compare\(\) takes a Problem \(popocp.load\(path\)\), not Result; give its "):
+        popocp.compare(small_result)
+
+
+def test_read_controls_takes_the_problem_second():
+    paper = popocp.load(PAPER)
+    controls = popocp.read_controls(SCHEDULE, paper)
+    assert controls.shape == (paper.intervals, len(paper.controls))
+    with pytest.raises(TypeError, match="not PosixPath"):
+        popocp.read_controls(paper, SCHEDULE)  # the arguments swapped
+
+
+# --------------------------------------------------------------------------- controls: real numbers only
+
+
+def entry_points(problem: popocp.Problem):
+    """Every public way to give controls for ``problem``, each a function of the controls."""
+    return {
+        "evaluate": lambda controls: popocp.evaluate(problem, controls),
+        "check": lambda controls: popocp.check(problem, controls),
+        "simulate": lambda controls: popocp.simulate(problem, controls, robots=10),
+        "solve guess": lambda controls: popocp.solve(problem, "indirect", guess=controls),
+    }
+
+
+@pytest.mark.parametrize(
+    "value, kind", [(0.5 + 3j, "complex128"), (0.5 + 0j, "complex128"), ("0.5", "text"), (True, "booleans")]
+)
+@pytest.mark.parametrize("entry", ["evaluate", "check", "simulate", "solve guess"])
+def test_controls_that_are_not_real_numbers_are_refused(small_problem, entry, value, kind):
+    """evaluate() dropped the imaginary part of complex controls (with a ComplexWarning only) and read "0.5" as 0.5."""
+    controls = np.full((small_problem.intervals, len(small_problem.controls)), value)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # refused before any cast
+        with pytest.raises(popocp.SpecError) as caught:
+            entry_points(small_problem)[entry](controls)
+    where = "guess" if entry == "solve guess" else "controls"
+    assert str(caught.value) == f"{where}: must be real numbers (integers or floats), got {kind}"
+
+
+def test_controls_as_python_objects_are_refused(small_problem):
+    controls = np.full((small_problem.intervals, len(small_problem.controls)), None)
+    with pytest.raises(popocp.SpecError, match=r"must be real numbers \(integers or floats\), got objects$"):
+        popocp.evaluate(small_problem, controls)
+
+
+def test_integer_controls_and_nested_lists_are_the_same_floats(small_problem):
+    ones = np.ones((small_problem.intervals, len(small_problem.controls)))
+    reference = popocp.evaluate(small_problem, ones).J
+    for same in (ones.astype(np.int64), ones.astype(np.uint8), ones.tolist(), ones.astype(int).tolist()):
+        assert popocp.evaluate(small_problem, same).J == reference

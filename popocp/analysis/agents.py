@@ -68,7 +68,7 @@ cells on an interval, ``PLANE_SAMPLING_CELLS`` per axis in the plane), then
 uniformly inside the cell.
 
 The empirical J is the mean of ``w_{q_T}(p_T)`` over all robots (lost ones
-contribute 0), with normal-approximation confidence intervals. Snapshots
+contribute 0), with Student-t confidence intervals (robots − 1 degrees of freedom). Snapshots
 compare histograms of every state's robots (on intervals, or rectangles in
 the plane) with the PDE density of the fine grid averaged over the same bins.
 """
@@ -77,10 +77,10 @@ from __future__ import annotations
 
 import functools
 import math
+import numbers
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from statistics import NormalDist
 from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
@@ -90,7 +90,14 @@ from popocp.errors import SpecError, quote, whole_number
 from popocp.model import Field, Profile
 from popocp.optimize.result import SNAPSHOT_FRACTIONS, Result, problem_and_controls
 from popocp.optimize.solve import evaluate, reduced_problem
-from popocp.spec.limits import MAX_CHUNKS, MAX_RK4_STEPS, MAX_ROBOT_STEPS, MAX_ROBOTS, MAX_SPLIT_ROBOTS
+from popocp.spec.limits import (
+    MAX_CHUNKS,
+    MAX_HISTOGRAM_BINS,
+    MAX_RK4_STEPS,
+    MAX_ROBOT_STEPS,
+    MAX_ROBOTS,
+    MAX_SPLIT_ROBOTS,
+)
 from popocp.spec.problem import Problem, grid_label
 
 #: Cells of the grid the initial positions are sampled from, on an interval.
@@ -211,9 +218,16 @@ class AgentSimulation:
     chunks: int = 1
 
     def confidence_interval(self, level: float = 0.95) -> tuple[float, float]:
-        """Confidence interval of the empirical J at ``level``."""
-        z = NormalDist().inv_cdf(0.5 + level / 2)
-        return self.J_mc - z * self.standard_error, self.J_mc + z * self.standard_error
+        """Confidence interval of the empirical J at ``level`` (Student's t, ``robots − 1`` degrees of freedom).
+
+        Raises
+        ------
+        ValueError
+            For a ``level`` that is not a number between 0 and 1.
+        """
+        if not (isinstance(level, numbers.Real) and 0 < level < 1):
+            raise ValueError(f"the level must be a number between 0 and 1, e.g. 0.95 (got {quote(level)})")
+        return student_interval(self.J_mc, self.standard_error, self.robots, level)
 
     def summary(self) -> dict[str, Any]:
         """The content of ``simulate.json``."""
@@ -253,7 +267,7 @@ class AgentSimulation:
                 + (f", {self.chunks} chunks)" if self.chunks > 1 else ")")
             ),
             (
-                f"J (robots)   {self.J_mc:.6f} ± {1.96 * self.standard_error:.6f}  (95%: [{low:.6f}, {high:.6f}], "
+                f"J (robots)   {self.J_mc:.6f} ± {(high - low) / 2:.6f}  (95%: [{low:.6f}, {high:.6f}], "
                 f"99%: [{low99:.6f}, {high99:.6f}])"
             ),
             (
@@ -275,12 +289,18 @@ class AgentSimulation:
                 f"({self.fine_grid_label} cells), every term"
             )
             for row in self.terms:
-                spread = "" if row["standard_error"] is None else f" ± {1.96 * row['standard_error']:.6f} (95%)"
-                plug = "" if row["standard_error"] is not None else " (the histogram's plug-in value, biased)"
+                error = row["standard_error"]
+                spread = "" if error is None else f" ± {self._half_width(error):.6f} (95%)"
+                plug = "" if error is not None else " (the histogram's plug-in value, biased)"
                 lines.append(
                     f"{row['term']:<16} robots {row['robots']:.6f}{spread}{plug}, fine PDE {row['pde_fine']:.6f}"
                 )
         return "\n".join(lines)
+
+    def _half_width(self, standard_error: float, level: float = 0.95) -> float:
+        """Half the width of the ``level`` interval of a mean over the robots with this ``standard_error``."""
+        low, high = student_interval(0.0, standard_error, self.robots, level)
+        return (high - low) / 2
 
     @property
     def fine_grid_label(self) -> str:
@@ -355,7 +375,8 @@ def simulate(
         the position, of Euler–Maruyama when a state diffuses (module docstring).
     bins
         Histogram bins per axis: one count (the same on every axis) or, in the
-        plane, a pair ``(bins_x, bins_y)``. Default: the spec's grid.
+        plane, a pair ``(bins_x, bins_y)``; at most :data:`~popocp.spec.limits.MAX_HISTOGRAM_BINS` bins in all.
+        Default: the spec's grid.
     workers, scheduler
         Where the chunks run: ``workers`` local Dask worker processes, or the Dask scheduler at the address
         ``scheduler``. Default: one after the other in this process. A run of one chunk always runs here
@@ -375,8 +396,12 @@ def simulate(
 
     Raises
     ------
+    TypeError
+        If ``source`` is neither a Result nor a Problem; for ``robots``, ``seed`` or ``chunk`` of the wrong type
+        (:func:`check_arguments`).
     ValueError
-        Without controls, for bad ``bins``, or for ``robots``, ``seed``, ``dt`` or ``chunk``
+        Without controls, for ``bins`` that are not whole numbers >= 1 or more than
+        :data:`~popocp.spec.limits.MAX_HISTOGRAM_BINS` in all, or for ``robots``, ``seed``, ``dt`` or ``chunk``
         that :func:`check_arguments` refuses.
     SpecError
         If an initial density's cell averages on the sampling grid are not finite, or a rate profile or a
@@ -387,9 +412,10 @@ def simulate(
         Naming the chunk, for any other error raised in a chunk of a run of several chunks.
     """
     clock = time.perf_counter()
-    problem, controls = problem_and_controls(source, controls)
+    problem, controls = problem_and_controls(source, controls, "simulate()")
     chunk = CHUNK_ROBOTS if chunk is None else chunk
     check_arguments(problem, robots, seed, dt, chunk)
+    edges = _bin_edges(problem, bins)
     sizes = chunk_sizes(robots, chunk)
     if len(sizes) > 1:
         from popocp.studies.executor import Executor, check_workers
@@ -398,7 +424,6 @@ def simulate(
         if workers is not None:  # a local worker per chunk at most
             workers = min(workers, len(sizes))
     motion = robot_motion(problem, dt, robots)
-    edges = _bin_edges(problem, bins)
     if len(sizes) == 1:
         if announce is not None and (scheduler is not None or (workers or 1) > 1 or dashboard):
             announce(f"{robots:,} robots are one chunk (at most {chunk:,}): they run in this process, not on Dask")
@@ -481,6 +506,34 @@ def chunk_seeds(seed: int | np.random.SeedSequence, n: int) -> list[np.random.Se
 def _snapshot_index(problem: Problem) -> list[int]:
     """The interval boundaries k of the snapshots (:data:`~popocp.optimize.result.SNAPSHOT_FRACTIONS` of K)."""
     return sorted({round(f * problem.intervals) for f in SNAPSHOT_FRACTIONS})
+
+
+def student_interval(mean: float, standard_error: float, count: int, level: float = 0.95) -> tuple[float, float]:
+    """``mean ± t·standard_error``: the two-sided ``level`` interval of a mean of ``count`` values.
+
+    ``t`` is the ``(1 + level)/2`` quantile of Student's t with ``count − 1`` degrees of freedom (2.571 for 95%
+    and 6 values; 1.960 in the limit), so that the interval holds for few values too, if they are normal.
+
+    Parameters
+    ----------
+    mean, standard_error
+        The mean and ``s/sqrt(count)``, s the sample standard deviation (ddof 1).
+    count
+        How many values; for fewer than two the interval is ``(mean, mean)`` (no spread to measure).
+    level
+        The confidence level, between 0 and 1.
+
+    Returns
+    -------
+    tuple of float
+        ``(low, high)``.
+    """
+    if count < 2:
+        return mean, mean
+    from scipy.special import stdtrit  # here: scipy is slow to import, and few runs need it
+
+    half = float(stdtrit(count - 1, 0.5 + level / 2)) * standard_error
+    return mean - half, mean + half
 
 
 @dataclass(frozen=True)
@@ -1155,17 +1208,36 @@ def _onto(values: np.ndarray, low: float, high: float, rule: str, mirror: bool =
 
 
 def _bin_edges(problem: Problem, bins: int | Sequence[int] | None) -> tuple[np.ndarray, ...]:
-    """Edges of the histogram bins along every axis (default: the spec's grid)."""
-    if bins is None:
-        counts = problem.discretization.shape
-    else:
-        counts = (bins,) * problem.dimension if isinstance(bins, (int, np.integer)) else tuple(np.atleast_1d(bins))
-        if len(counts) != problem.dimension or not all(
-            isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= 1 for n in counts
-        ):
-            pair = " or a pair of them" if problem.dimension == 2 else ""
-            raise ValueError(f"bins must be a positive integer{pair} (got {bins!r})")
+    """Edges of the histogram bins along every axis (default: the spec's grid), checked by :func:`_bin_counts`."""
+    counts = problem.discretization.shape if bins is None else _bin_counts(problem.dimension, bins)
     return tuple(np.linspace(low, high, int(n) + 1) for (low, high), n in zip(problem.domain, counts))
+
+
+def _bin_counts(dimension: int, bins: object) -> tuple[int, ...]:
+    """The bins per axis of :func:`simulate`'s ``bins``: one whole number >= 1 for every axis, or one per axis.
+
+    Raises
+    ------
+    ValueError
+        For anything else, or for more than :data:`~popocp.spec.limits.MAX_HISTOGRAM_BINS` bins in all.
+    """
+    if whole_number(bins):
+        counts: tuple[object, ...] = (bins,) * dimension
+    elif isinstance(bins, (list, tuple)) or (isinstance(bins, np.ndarray) and bins.ndim == 1):
+        counts = tuple(bins)
+    else:
+        counts = ()
+    valid = len(counts) == dimension and all(whole_number(n) for n in counts)
+    checked = tuple(int(cast("int", n)) for n in counts) if valid else ()
+    if not checked or min(checked) < 1:
+        pair = " or a pair of them" if dimension == 2 else ""
+        raise ValueError(f"bins must be a positive integer{pair} (got {quote(bins)})")
+    if math.prod(checked) > MAX_HISTOGRAM_BINS:
+        raise ValueError(
+            f"bins = {quote(bins)} make {math.prod(checked):,} histogram bins, more than "
+            f"{MAX_HISTOGRAM_BINS:,} (the limit): choose fewer"
+        )
+    return checked
 
 
 def initial_robots(problem: Problem, robots: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

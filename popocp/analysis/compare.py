@@ -15,7 +15,7 @@ from popocp.io import file_hashes, write_directory, write_json
 from popocp.optimize.registry import METHODS
 from popocp.optimize.result import Result
 from popocp.optimize.solve import solve
-from popocp.spec.problem import Problem
+from popocp.spec.problem import Problem, checked_problem
 
 #: Relative J^ε difference below which the two methods count as having found the same optimum.
 SAME_OPTIMUM_RTOL = 1e-3
@@ -194,5 +194,11 @@ def compare(problem: Problem, announce: Callable[[str], None] | None = None) -> 
     Returns
     -------
     Comparison
+
+    Raises
+    ------
+    TypeError
+        If ``problem`` is not a :class:`~popocp.Problem` (a Result: give its ``problem``).
     """
+    problem = checked_problem(problem, "compare()")
     return Comparison(**{method: solve(problem, method, announce=announce) for method in METHODS})

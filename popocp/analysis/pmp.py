@@ -264,12 +264,14 @@ def check(
 
     Raises
     ------
+    TypeError
+        If ``source`` is neither a Result nor a Problem.
     SpecError
-        If the checker's trajectory, which keeps every RK4 step, would exceed
-        :data:`~popocp.spec.limits.MAX_STATE_VALUES` numbers or
+        For ``controls`` that :meth:`Problem.checked_controls` refuses, or if the checker's trajectory, which
+        keeps every RK4 step, would exceed :data:`~popocp.spec.limits.MAX_STATE_VALUES` numbers or
         :data:`~popocp.spec.limits.MAX_RK4_STEPS` steps (``--cells`` or the spec's grid too fine).
     """
-    problem, controls = problem_and_controls(source, controls)
+    problem, controls = problem_and_controls(source, controls, "check()")
     if isinstance(source, Result):
         multipliers, multipliers_source = source.multipliers, source.multipliers_source
     coarse = reduced_problem(problem)

@@ -46,7 +46,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from popocp._version import __version__
-from popocp.analysis.agents import Motion, advance, initial_robots, inside, robot_motion
+from popocp.analysis.agents import Motion, advance, initial_robots, inside, robot_motion, student_interval
 from popocp.control.disturbances import MIN_SPEED_MULTIPLIER, Disturbances, parse_disturbances
 from popocp.control.observers import check_states_distinguishable, estimate_density, fit_speed_scale, infer_states
 from popocp.errors import SpecError, whole_number
@@ -57,7 +57,7 @@ from popocp.optimize.reduced import ReducedProblem
 from popocp.optimize.result import SNAPSHOT_FRACTIONS, Result
 from popocp.optimize.solve import evaluate, solve
 from popocp.spec.limits import MAX_ROBOT_REPLICAS, MAX_ROBOTS
-from popocp.spec.problem import Problem
+from popocp.spec.problem import Problem, checked_problem
 from popocp.spec.validation import section_defaults
 from popocp.studies.executor import Executor, TaskError, check_workers
 
@@ -273,13 +273,12 @@ class ClosedLoopStudy:
 
 
 def _mean_ci(values: np.ndarray) -> tuple[float, tuple[float, float]]:
+    """The mean of ``values`` and its 95% interval (:func:`~popocp.analysis.agents.student_interval`)."""
     mean = float(np.mean(values))
     if values.size < 2:
         return mean, (mean, mean)
-    from scipy.special import stdtrit
-
-    half = float(stdtrit(values.size - 1, 0.975)) * float(np.std(values, ddof=1)) / math.sqrt(values.size)
-    return mean, (mean - half, mean + half)
+    standard_error = float(np.std(values, ddof=1)) / math.sqrt(values.size)
+    return mean, student_interval(mean, standard_error, values.size)
 
 
 def closed_loop(
@@ -350,6 +349,8 @@ def closed_loop(
 
     Raises
     ------
+    TypeError
+        If ``problem`` is not a :class:`~popocp.Problem`.
     SpecError
         For a bad setting (:func:`check_settings`), a bad ``workers`` or ``scheduler``
         (:func:`~popocp.studies.executor.check_workers`), or a cluster that cannot be reached.
@@ -364,6 +365,7 @@ def closed_loop(
     >>> study.runs["closed_loop"].J                                                       # doctest: +SKIP
     """
     clock = time.perf_counter()
+    problem = checked_problem(problem, "closed_loop()")
     spec: dict[str, Any] = {  # the schema takes 100.0 for an integer, as the spec's other counts do: a whole number
         key: int(value) if isinstance(value, float) and value.is_integer() else value
         for key, value in {**section_defaults("popocp.spec", "closed_loop"), **problem.closed_loop}.items()

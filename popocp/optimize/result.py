@@ -49,17 +49,28 @@ if TYPE_CHECKING:
     from popocp.plotting.background import FigureProcess
 
 
-def problem_and_controls(source: Result | Problem, controls: np.ndarray | None) -> tuple[Problem, np.ndarray]:
+def problem_and_controls(
+    source: Result | Problem, controls: np.ndarray | None, caller: str
+) -> tuple[Problem, np.ndarray]:
     """``(problem, controls)`` of a Result, or of a Problem with the ``controls`` given for it.
+
+    ``caller`` is the function as a message names it, e.g. ``"check()"``.
 
     Raises
     ------
+    TypeError
+        If ``source`` is neither a Result nor a Problem.
     ValueError
         A Problem without controls; a :class:`~popocp.errors.SpecError` for controls of the wrong shape, not
         finite or outside the bounds (:meth:`Problem.checked_controls`).
     """
     if isinstance(source, Result):
         return source.problem, source.controls
+    if not isinstance(source, Problem):
+        raise TypeError(
+            f"{caller} takes a Result (popocp.solve) or a Problem (popocp.load(path)) with its controls, "
+            f"not {type(source).__name__}"
+        )
     if controls is None:
         raise ValueError("controls are required with a Problem (or pass a Result)")
     return source, source.checked_controls(controls)

@@ -24,7 +24,7 @@ from popocp.optimize.solution import Solution
 from popocp.optimize.stationary import ReducibleChain, StationaryProblem, solve_nlp as solve_stationary_nlp
 from popocp.optimize.switching import schedule_switching_times
 from popocp.spec.limits import MAX_DIFFUSION_BAND, MAX_DIFFUSION_NUMBER, MAX_RK4_STEPS, MAX_STATE_VALUES
-from popocp.spec.problem import STATIONARY, Problem, grid_label
+from popocp.spec.problem import STATIONARY, Problem, checked_problem, grid_label
 
 if TYPE_CHECKING:
     from types import FrameType
@@ -232,7 +232,15 @@ def evaluate(problem: Problem, controls: np.ndarray, *, cells: int | tuple[int, 
     Returns
     -------
     Evaluation
+
+    Raises
+    ------
+    TypeError
+        If ``problem`` is not a :class:`~popocp.Problem`.
+    SpecError
+        For controls that :meth:`Problem.checked_controls` refuses.
     """
+    problem = checked_problem(problem, "evaluate()")
     return _evaluation(problem, reduced_problem(problem, cells), problem.checked_controls(controls))
 
 
@@ -325,7 +333,16 @@ def solve(
     -------
     Result
         The best of all starts by J^ε; ``result.starts`` holds every start with its own Solution.
+
+    Raises
+    ------
+    TypeError
+        If ``problem`` is not a :class:`~popocp.Problem` (a path: give ``popocp.load(path)``).
+    ValueError
+        For an unknown ``method``; a :class:`~popocp.errors.SpecError` for a ``guess`` that
+        :meth:`Problem.checked_controls` refuses.
     """
+    problem = checked_problem(problem, "solve()")
     if method not in registry.METHODS:
         raise ValueError(f"unknown method {method!r} (available: {', '.join(registry.METHODS)})")
     if problem.stationary:

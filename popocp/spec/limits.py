@@ -77,6 +77,12 @@ MAX_SPLIT_ROBOTS = 1_000_000_000
 (each worker holds one chunk at a time); with position-dependent velocities or diffusion also bounded by
 :data:`MAX_ROBOT_STEPS`. 10⁹ robots of the paper's problem are a few hours of one core."""
 
+MAX_HISTOGRAM_BINS = 1_000_000
+"""Most bins of a snapshot histogram of ``popocp.simulate`` (``bins``, or ``bins_x × bins_y`` in the plane), as many
+as the cells of a grid (:data:`MAX_CELLS`), so that the default, the spec's grid, always fits. Every state's
+counts, histogram and bin-averaged PDE density are kept at the five snapshots: some 360 MB for 3 states at the
+limit."""
+
 MAX_CHUNKS = 100_000
 """Most chunks of one ``popocp simulate`` run (tasks of the executor)."""
 

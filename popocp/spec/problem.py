@@ -96,6 +96,9 @@ ZONE_SAMPLES = {1: 4097, 2: 513}
 #: How far from 1 the sum of a control's zones may be.
 ZONE_TOLERANCE = 1e-9
 
+#: The numpy dtype kinds of controls: signed and unsigned integers and floats (:meth:`Problem.checked_controls`).
+REAL_KINDS = "iuf"
+
 FILE_OPTIONS = re.compile(r"file|lib$")
 """``solver.ipopt`` and ``solver.options`` names refused: every name that contains ``file`` or ends in ``lib``.
 
@@ -450,13 +453,18 @@ class Problem:
         Raises
         ------
         SpecError
-            Naming ``what`` (e.g. ``guess``), for another shape, a value that is not finite, or one outside its
-            control's ``[min, max]`` (rates are never negative; a schedule beyond the bounds is not this problem's).
+            Naming ``what`` (e.g. ``guess``), for values that are not real numbers (complex, text, booleans,
+            objects: casting would drop an imaginary part or read ``"0.5"`` as 0.5), another shape, a value that is
+            not finite, or one outside its control's ``[min, max]`` (rates are never negative; a schedule beyond the
+            bounds is not this problem's).
         """
         try:
-            array = np.asarray(controls, dtype=float)
-        except (TypeError, ValueError):
+            values = np.asarray(controls)
+        except (TypeError, ValueError):  # ragged nested lists
             raise SpecError(f"must be numbers, got {type(controls).__name__}", source=what) from None
+        if values.dtype.kind not in REAL_KINDS:
+            raise SpecError(f"must be real numbers (integers or floats), got {_dtype_label(values.dtype)}", source=what)
+        array = values.astype(float)
         expected = (self.intervals, len(self.controls))
         if array.shape != expected:
             raise SpecError(f"have shape {array.shape}, the problem needs {expected}", source=what)
@@ -489,6 +497,32 @@ class Problem:
     def error(self, path: Iterable[str | int], message: str) -> SpecError:
         """A :class:`SpecError` about the spec key ``path``, at its line in the spec file (if known)."""
         return failure(self.source, self.lines)(path, message)
+
+
+def checked_problem(value: object, caller: str) -> Problem:
+    """``value`` if it is a :class:`Problem`, else a one-line TypeError: what ``caller`` takes and got.
+
+    Parameters
+    ----------
+    value
+        What was passed for the problem.
+    caller
+        The function as the message names it, e.g. ``"solve()"``.
+
+    Raises
+    ------
+    TypeError
+        For anything else, e.g. a path (give ``popocp.load(path)``) or a Result (give its ``problem``).
+    """
+    if isinstance(value, Problem):
+        return value
+    hint = "; give its .problem" if isinstance(getattr(value, "problem", None), Problem) else ""
+    raise TypeError(f"{caller} takes a Problem (popocp.load(path)), not {type(value).__name__}{hint}")
+
+
+def _dtype_label(dtype: np.dtype[Any]) -> str:
+    """What the values of an array of ``dtype`` are, for a message: ``complex128``, ``text``, ``objects``."""
+    return {"U": "text", "S": "bytes", "O": "objects", "b": "booleans"}.get(dtype.kind, dtype.name)
 
 
 def _unpickle_problem(
