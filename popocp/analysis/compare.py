@@ -16,7 +16,7 @@ from popocp.io import file_hashes, write_directory, write_json
 from popocp.optimize.registry import METHODS
 from popocp.optimize.result import Result
 from popocp.optimize.solve import solve
-from popocp.spec.problem import STATIONARY, Problem
+from popocp.spec.problem import STATIONARY, Problem, checked_problem
 
 #: Relative J^ε difference below which the two methods count as having found the same optimum.
 SAME_OPTIMUM_RTOL = 1e-3
@@ -198,9 +198,12 @@ def compare(problem: Problem, announce: Callable[[str], None] | None = None) -> 
 
     Raises
     ------
+    TypeError
+        If ``problem`` is not a :class:`~popocp.Problem` (a Result: give its ``problem``).
     SpecError
         For a ``horizon: stationary`` design, which only the direct method solves, before either solve.
     """
+    problem = checked_problem(problem, "compare()")
     if problem.stationary:
         raise SpecError(
             f"compare solves by both methods ({', '.join(METHODS)}); horizon: {STATIONARY} has the direct "

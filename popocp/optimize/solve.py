@@ -25,7 +25,7 @@ from popocp.optimize.solution import Solution
 from popocp.optimize.stationary import ReducibleChain, StationaryProblem, solve_nlp as solve_stationary_nlp
 from popocp.optimize.switching import schedule_switching_times
 from popocp.spec.limits import MAX_DIFFUSION_BAND, MAX_DIFFUSION_NUMBER, MAX_RK4_STEPS, MAX_STATE_VALUES
-from popocp.spec.problem import STATIONARY, Problem, grid_label
+from popocp.spec.problem import STATIONARY, Problem, checked_problem, grid_label
 
 if TYPE_CHECKING:
     from types import FrameType
@@ -313,9 +313,13 @@ def evaluate(problem: Problem, controls: np.ndarray, *, cells: int | tuple[int, 
 
     Raises
     ------
+    TypeError
+        If ``problem`` is not a :class:`~popocp.Problem`.
     SpecError
-        As :func:`reduced_problem`, or where the chain of a stationary design is reducible at ``controls``.
+        For controls that :meth:`Problem.checked_controls` refuses, as :func:`reduced_problem`, or where the chain
+        of a stationary design is reducible at ``controls``.
     """
+    problem = checked_problem(problem, "evaluate()")
     controls = problem.checked_controls(controls)
     if problem.stationary:
         return _stationary_evaluation(problem, controls, cells)
@@ -437,7 +441,16 @@ def solve(
     -------
     Result
         The best of all starts by J^ε; ``result.starts`` holds every start with its own Solution.
+
+    Raises
+    ------
+    TypeError
+        If ``problem`` is not a :class:`~popocp.Problem` (a path: give ``popocp.load(path)``).
+    ValueError
+        For an unknown ``method``; a :class:`~popocp.errors.SpecError` for a ``guess`` that
+        :meth:`Problem.checked_controls` refuses.
     """
+    problem = checked_problem(problem, "solve()")
     if method not in registry.METHODS:
         raise ValueError(f"unknown method {method!r} (available: {', '.join(registry.METHODS)})")
     if problem.stationary:
