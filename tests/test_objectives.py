@@ -15,10 +15,11 @@ import popocp
 from popocp.analysis.distances import distances, wasserstein1_line
 from popocp.analysis.pmp import CheckOptions, _check_control
 from popocp.discretize.operators import casadi_interval_map
+from popocp.errors import SpecError
 from popocp.optimize.objective import ControlCostL1, DiscreteObjective
 from popocp.optimize.solve import reduced_problem
 
-from .conftest import ROOT, plane_problem, two_state_problem
+from .conftest import PAPER_SPEC, ROOT, plane_problem, two_state_problem
 
 TARGET_1D = "exp(-(x-2.5)**2/0.2)"
 TARGET_2D = "exp(-((x-2.5)**2 + (y-1.5)**2)/0.4)"
@@ -35,6 +36,40 @@ TERMS = {
         "control_cost": {"kind": "l1", "epsilon": 1e-3},
     },
 }
+
+
+@pytest.mark.parametrize(
+    ("setting", "path", "wanted"),
+    [  # features narrower than the samples' spacing: the grids meet what the samples missed
+        (
+            "objective.terminal.target={density: '-1e6 if 1.0 < x < 1.003 else 0.2', states: [stop]}",
+            "objective.terminal.target.density",
+            "a target density must be >= 0: its cell averages reach",
+        ),
+        (
+            "objective.terminal.target={density: '1 if abs(x - 0.99609375) < 0.001 else 0', states: [stop]}",
+            "objective.terminal.target.density",
+            "a target density must have a positive integral: its cell averages are 0 on the 32-cell grid",
+        ),
+        (
+            "objective.running.weight.stop=sqrt(-1) if 1.0 < x < 1.003 else 0",
+            "objective.running.weight",
+            "the functional weights are not finite on the 32-cell grid",
+        ),
+        (
+            "objective.terminal.weight.left=sqrt(-1) if 1.0 < x < 1.003 else 0",
+            "objective.terminal.weight",
+            "the functional weights are not finite on the 32-cell grid",
+        ),
+    ],
+)
+def test_objective_expressions_are_checked_on_the_grid(setting, path, wanted):
+    """They were checked on the samples only: the solve then said success with a NaN relative L2 and W1 (invalid
+    JSON in summary.json), or J = -2.6e9 for a target that dips below 0 between the samples."""
+    problem = popocp.load(PAPER_SPEC, ["epsilon=0", "discretization.cells=32", "intervals=20", setting])
+    with pytest.raises(SpecError) as caught:
+        problem.discretize()
+    assert caught.value.path == path and wanted in caught.value.reason
 
 
 def build(plane: bool, term: str) -> popocp.Problem:

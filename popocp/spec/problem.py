@@ -388,6 +388,7 @@ class Problem:
                     f"{np.min(checks[-1][1]):.6g}; the samples missed it)",
                 )
         self._check_zones_on(disc.grid, label)
+        self._check_objective_on(disc, label)
         if disc.profiles is not None:
             for profile, values in zip(self.model.profiles, disc.profiles):
                 if profile is None:
@@ -493,6 +494,40 @@ class Problem:
         again (it may have changed or gone since).
         """
         return _unpickle_problem, (dict(self.data), self.source, dict(self.lines), self.initial_guess)
+
+    def _check_objective_on(self, disc: Discretization, label: str) -> None:
+        """The objective's arrays on a grid: finite and within :data:`~popocp.spec.limits.MAX_MAGNITUDE`, and a
+        target's cell averages >= 0, as the samples of its expressions were (a grid can meet what they missed).
+
+        The states' own weights are checked before this; a weight term that fails here fails by the objective
+        section's ``weight``.
+        """
+        from popocp.optimize.objective import DiscreteTarget
+
+        discrete = self.objective.on(disc, self.interval)
+        for when, terms in (("terminal", discrete.terminal), ("running", discrete.running)):
+            for term in terms:
+                is_target = isinstance(term, DiscreteTarget)
+                path: Path_ = ("objective", when, "target", "density") if is_target else ("objective", when, "weight")
+                values = term.target if is_target else term.omega  # type: ignore[union-attr]
+                what = "the target's cell averages" if is_target else "the functional weights"
+
+                def error(message: str, path: Path_ = path, what: str = what) -> SpecError:
+                    return self.error(path, f"{what} {message} on the {label}")
+
+                _check_magnitude(values, error)
+                if is_target and np.min(values) < 0:
+                    raise self.error(
+                        path,
+                        f"a target density must be >= 0: its cell averages reach {np.min(values):.6g} on the "
+                        f"{label} (the samples missed it)",
+                    )
+                if is_target and not np.max(values) > 0:  # what the distances at T are relative to
+                    raise self.error(
+                        path,
+                        f"a target density must have a positive integral: its cell averages are 0 on the {label} "
+                        "(narrower than a cell?)",
+                    )
 
     def error(self, path: Iterable[str | int], message: str) -> SpecError:
         """A :class:`SpecError` about the spec key ``path``, at its line in the spec file (if known)."""
