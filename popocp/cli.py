@@ -399,7 +399,7 @@ def _check(args) -> int:
     refuse_symlink(directory)
     if problem.stationary:
         raise SpecError(
-            "horizon: stationary has no minimum principle in time to check; its optimum satisfies the "
+            "a stationary design has no minimum principle in time to check; its optimum satisfies the "
             "first-order conditions of the box on the exact gradient (popocp.optimize.stationary)",
             source=problem.source,
             path="horizon",

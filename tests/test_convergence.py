@@ -80,6 +80,7 @@ def test_grids_not_refined_by_one_ratio_have_no_order():
         ([16], [], "schemes: give one scheme or more, as a list"),
         ([16], "upwind1", "schemes: give one scheme or more, as a list"),
         ([16], ["upwind9"], "schemes: unknown scheme 'upwind9'"),
+        ([16, 32], ["upwind1", "upwind1"], "schemes: scheme 'upwind1' is given twice"),  # IndexError after solving
     ],
 )
 def test_the_api_refuses_bad_grids_in_one_line_before_solving(cells, schemes, message):
@@ -87,6 +88,17 @@ def test_the_api_refuses_bad_grids_in_one_line_before_solving(cells, schemes, me
     with pytest.raises(popocp.SpecError) as caught:
         popocp.convergence(problem, cells=cells, schemes=schemes)
     assert message in str(caught.value) and "\n" not in str(caught.value)
+
+
+def test_the_formulas_refuse_what_has_no_meaning():
+    """An IndexError for fewer cell counts than values, a ZeroDivisionError for cells 0 or a ratio of 1."""
+    with pytest.raises(ValueError, match=r"cells must be one whole number >= 1 per value \(3\)"):
+        popocp.observed_order([1.0, 1.5, 1.7], cells=[10, 20])
+    with pytest.raises(ValueError, match="cells must be one whole number >= 1 per value"):
+        popocp.observed_order([1.0, 1.5, 1.7], cells=[0, 0, 0])
+    for order, ratio in ((0.0, 2.0), (2.0, 1.0), (-1.0, 2.0)):
+        with pytest.raises(ValueError, match="Richardson needs a refinement ratio > 1 and an order > 0"):
+            popocp.richardson([1.0, 1.5], order, ratio)
 
 
 def test_equal_values_have_no_order():

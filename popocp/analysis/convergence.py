@@ -57,6 +57,8 @@ def observed_order(values: Sequence[float], cells: Sequence[int] | None = None) 
         ratio ``r = cells_i / cells_{i-1} = cells_{i-1} / cells_{i-2}``; None for the first two values, where the
         ratios differ, and wherever a difference is zero or does not shrink.
     """
+    if cells is not None and (len(cells) != len(values) or not all(whole_number(c) and c >= 1 for c in cells)):
+        raise ValueError(f"cells must be one whole number >= 1 per value ({len(values)}), got {quote(cells)}")
     orders: list[float | None] = [None] * len(values)
     for i in range(2, len(values)):
         ratio = 2.0 if cells is None else _common_ratio(cells[i - 2], cells[i - 1], cells[i])
@@ -90,6 +92,8 @@ def richardson(values: Sequence[float], order: float | None, ratio: float = 2.0)
     """
     if order is None or len(values) < 2:
         return None
+    if not (ratio > 1 and order > 0):
+        raise ValueError(f"Richardson needs a refinement ratio > 1 and an order > 0 (got ratio {ratio}, order {order})")
     return values[-1] + (values[-1] - values[-2]) / (ratio**order - 1.0)
 
 
@@ -112,6 +116,9 @@ def check_grids(cells: Sequence[int], schemes: Sequence[str], where: tuple[str, 
     unknown = [s for s in schemes if s not in SCHEMES]
     if unknown:
         raise SpecError(f"unknown scheme {quote(unknown[0])} (allowed: {', '.join(SCHEMES)})", source=where[1])
+    twice = next((s for s in schemes if list(schemes).count(s) > 1), None)
+    if twice is not None:
+        raise SpecError(f"scheme {quote(twice)} is given twice", source=where[1])
 
 
 def convergence(
