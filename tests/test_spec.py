@@ -920,6 +920,22 @@ def test_numbers_without_a_dot_are_floats(tmp_path):
     assert read_yaml("a: e5\nb: 1e\nc: 1_000\n", "s.yaml")[0] == {"a": "e5", "b": "1e", "c": 1000}
 
 
+def test_numbers_are_what_they_look_like_not_yaml_1_1(tmp_path):
+    """YAML 1.1 read --set intervals=010 as 8 (octal), horizon=1:30 as 90 (base 60) and yes as true."""
+    problem = popocp.load(PAPER, ["intervals=010", "solver.ipopt.print_timing_statistics=yes"])
+    assert problem.intervals == 10 and problem.solver.options["print_timing_statistics"] == "yes"
+    with pytest.raises(SpecError, match="horizon"):  # a string now, which the schema refuses
+        popocp.load(PAPER, ["horizon=1:30"])
+    assert read_yaml("a: 0o10\nb: 0x10\nc: 3_0.0\nd: .inf\ne: True\nf: no\n", "s.yaml")[0] == {
+        "a": 8,
+        "b": 16,
+        "c": 30.0,
+        "d": float("inf"),
+        "e": True,
+        "f": "no",
+    }
+
+
 def test_spec_file_larger_than_the_limit(tmp_path):
     path = tmp_path / "big.yaml"
     path.write_text(PAPER_TEXT + "#" * limits.MAX_INPUT_BYTES)

@@ -19,14 +19,46 @@ _PLAIN_KEY = re.compile(r"[^\s.\[\]'\"]+")
 
 
 class _Loader(yaml.SafeLoader):
-    """PyYAML's safe loader that also reads ``1e-6`` and ``2E5`` as floats (YAML 1.1 wants a dot, a signed exponent)."""
+    """PyYAML's safe loader with the booleans, integers and floats of YAML 1.2's core schema.
+
+    PyYAML implements YAML 1.1, which reads ``010`` as 8 (octal), ``1:30`` as 90 (base 60) and
+    ``yes``/``no``/``on``/``off`` as booleans, and wants a dot and a signed exponent in ``1e-6``. Here a number
+    is what it looks like: ``010`` is 10, ``0o10`` is 8, ``0x10`` is 16, ``1e-6`` and ``2E5`` are floats, ``.inf``
+    and ``.nan`` are infinity and NaN, and underscores group digits as in Python (``1_000``); ``1:30`` and
+    ``yes`` are strings; ``true``/``false`` (also ``True``, ``TRUE``, …) are the booleans.
+    """
+
+    def construct_yaml_int(self, node: yaml.ScalarNode) -> int:
+        """Decimal, ``0o`` octal or ``0x`` hexadecimal (what :data:`_CORE_INT` admits)."""
+        value = str(self.construct_scalar(node))
+        if value.startswith(("0o", "0x")):
+            return int(value[2:], 8 if value[1] == "o" else 16)
+        return int(value, 10)  # Python's int takes the underscores between digits
 
 
-_Loader.add_implicit_resolver(
-    "tag:yaml.org,2002:float",
-    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
-    list("-+0123456789."),
+#: Decimal digits, grouped by underscores between them as in Python's literals.
+_DIGITS = r"[0-9]+(?:_[0-9]+)*"
+
+#: YAML 1.2 core schema: the booleans, integers and floats, with the first characters they can start with.
+_CORE_RESOLVERS = (
+    ("tag:yaml.org,2002:bool", r"^(?:true|True|TRUE|false|False|FALSE)$", "tTfF"),
+    ("tag:yaml.org,2002:int", rf"^(?:[-+]?{_DIGITS}|0o[0-7]+|0x[0-9a-fA-F]+)$", "-+0123456789"),
+    (
+        "tag:yaml.org,2002:float",
+        (
+            rf"^(?:[-+]?(?:\.{_DIGITS}|{_DIGITS}(?:\.(?:{_DIGITS})?)?)(?:[eE][-+]?[0-9]+)?"
+            r"|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))$"
+        ),
+        "-+0123456789.",
+    ),
 )
+_Loader.yaml_implicit_resolvers = {  # PyYAML's, without its YAML 1.1 booleans, integers and floats
+    first: [(tag, pattern) for tag, pattern in resolvers if tag not in {t for t, _, _ in _CORE_RESOLVERS}]
+    for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
+}
+for _tag, _pattern, _first in _CORE_RESOLVERS:
+    _Loader.add_implicit_resolver(_tag, re.compile(_pattern), list(_first))
+_Loader.add_constructor("tag:yaml.org,2002:int", _Loader.construct_yaml_int)
 
 
 def format_path(path: Iterable[str | int]) -> str:
