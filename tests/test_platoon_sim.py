@@ -333,3 +333,60 @@ def test_a_run_that_fails_while_writing_leaves_the_old_directory_as_it_was(in_tm
     monkeypatch.setattr("popocp.platoon.cli.step_log", fail)  # after summary.csv and summary.md are written
     assert cli.main([*QUICK, "--set=duration=3"]) == code
     assert snapshot(in_tmp / "out") == before and sorted(p.name for p in in_tmp.iterdir()) == ["out"]
+
+
+#: An absurd stage-2 gain and speed limit: the vehicles' states overflow to NaN within a few steps.
+ABSURD = ("duration=2", "tracking.gain=1e200", "vehicles.max_speed=1e200")
+
+
+def test_a_vehicle_that_blows_up_stops_the_run_in_stage_2():
+    """Non-finite vehicle states end the run: it is cut before them, and every number left is finite."""
+    scenario = load(PATH, ABSURD)
+    assert references(scenario).diverged_at is None  # stage 1 alone is fine
+    run = simulate(scenario)
+    assert run.diverged_stage == "vehicles" and 0 < run.diverged_at < scenario.duration
+    assert len(run.t) == round(run.diverged_at / scenario.dt)  # the samples before the first bad one
+    assert len(run.references.position) == len(run.t)
+    for tr in run.tracks:
+        assert len(tr.state) == len(run.t) and len(tr.command) == len(run.t) - 1
+        assert np.all(np.isfinite(tr.state)) and np.all(np.isfinite(tr.error))
+    row = run.summary()
+    assert row["diverged_at"] == run.diverged_at and row["steady_tracking_error"] is None
+    assert simulate(load(PATH, SHORT)).diverged_at is None
+
+
+def test_cli_exits_1_with_one_line_and_finite_files_when_a_vehicle_blows_up(in_tmp, capsys):
+    argv = ["platoon", str(PATH), "--no-compare", "--no-animation", "-o", "out", *(f"--set={s}" for s in ABSURD)]
+    assert cli.main(argv) == 1
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if "diverged" in line]
+    assert len(lines) == 1 and "stage 2" in lines[0] and "Traceback" not in err
+    out = in_tmp / "out"
+    run = np.load(next(out.glob("run-*.npz")))
+    for name in ("vehicle_state", "vehicle_command", "tracking_error", "reference_position"):
+        assert np.all(np.isfinite(run[name])), name
+    for name in FIGURES[:-1]:
+        assert (out / name).stat().st_size > 0, name
+    row = json.loads((out / "platoon.json").read_text())["runs"][0]
+    assert row["diverged_stage"] == "vehicles" and row["diverged_at"] == pytest.approx(run["t"][-1] + 0.02)
+
+
+def test_vehicle_avoidance_of_too_many_vehicles_is_refused_at_load(in_tmp, capsys):
+    """The pairwise Jacobian of 293 vehicles exceeds MAX_AVOIDANCE_JACOBIAN; 292 is the largest allowed."""
+    data = yaml.safe_load(PATH.read_text())
+    data["tasks"] = [task for task in data["tasks"] if task["kind"] in ("vehicle_avoidance", "barycenter")]
+    data["vehicles"]["positions"] = [[float(i), 0.0] for i in range(292)]
+    for key in ("headings", "count"):
+        data["vehicles"].pop(key, None)
+    assert build_scenario(data).vehicles.count == 292
+    data["vehicles"]["positions"].append([292.0, 0.0])
+    with pytest.raises(SpecError) as error:
+        build_scenario(data, "s.yaml")
+    assert error.value.path == "tasks[0].kind" and "42,778 × 586 Jacobian" in error.value.reason
+    big = in_tmp / "big.yaml"
+    data["vehicles"]["positions"] = [[float(i), 0.0] for i in range(1000)]
+    big.write_text(yaml.safe_dump(data))
+    assert cli.main(["platoon", str(big), "--no-figures"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("popocp: error: ") and "tasks[0].kind" in err
+    assert "above 25,000,000 (the limit)" in err

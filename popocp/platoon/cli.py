@@ -18,8 +18,9 @@ The directory is written whole (:func:`popocp.io.write_directory`): it
 replaces an earlier platoon run with everything in it, or is not written at
 all, and a directory of another kind is refused before the runs start.
 
-Exit codes: 0 done, 1 the scenario's own combination diverged (files are
-still written), 2 bad input (one line on stderr, raised as
+Exit codes: 0 done, 1 the scenario's own combination diverged, in stage 1
+(references) or stage 2 (a vehicle's state); one line on stderr says when
+and which, and the files are still written, cut before the divergence; 2 bad input (one line on stderr, raised as
 :class:`popocp.errors.SpecError` and reported by :func:`popocp.cli.main`).
 """
 
@@ -28,6 +29,7 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -36,6 +38,12 @@ import numpy as np
 if TYPE_CHECKING:
     from popocp.platoon.scenario import Scenario
     from popocp.platoon.simulate import Run
+
+#: What a divergence of each stage means, for the message of exit code 1.
+DIVERGED: dict[str | None, str] = {
+    "references": "stage 1: a reference position",
+    "vehicles": "stage 2: a vehicle's state",
+}
 
 #: The file that marks a platoon run's directory (:data:`popocp.io.OUTPUT_KINDS`).
 MARKER = "platoon.json"
@@ -69,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     from popocp.cli import output_directory
     from popocp.io import replaceable
     from popocp.platoon.scenario import load
-    from popocp.platoon.simulate import simulate
+    from popocp.platoon.simulate import BLOWUP, simulate
 
     scenario = load(args.scenario, args.settings)
     directory = output_directory(args.output, Path("runs") / scenario.name)
@@ -88,7 +96,16 @@ def run(args: argparse.Namespace) -> int:
     for note in scenario.notes:
         print(f"note: {note}")
     print(f"written to {directory}")
-    return 0 if runs[0].references.diverged_at is None else 1
+    own = runs[0]
+    if own.diverged_at is None:
+        return 0
+    print(
+        f"popocp: platoon {scenario.name}: {own.references.combination.label} diverged at t = {own.diverged_at:g} s "
+        f"({DIVERGED[own.diverged_stage]} stopped being finite or left the |p| < {BLOWUP:g} box); "
+        "the files hold the run up to then",
+        file=sys.stderr,
+    )
+    return 1
 
 
 def save(scenario: Scenario, runs: list[Run], directory: Path, figures: bool = True, animation: bool = True) -> Path:

@@ -49,8 +49,10 @@ def _grid(count: int, width: float = 4.6, height: float = 3.4, columns: int = 3)
 
 
 def _title(run: Run) -> str:
-    diverged = run.references.diverged_at
-    return run.references.combination.label + ("" if diverged is None else f" (diverged at t = {diverged:g} s)")
+    diverged = run.diverged_at
+    if diverged is None:
+        return run.references.combination.label
+    return f"{run.references.combination.label} ({run.diverged_stage} diverged at t = {diverged:g} s)"
 
 
 def _extent(run: Run) -> tuple[tuple[float, float], tuple[float, float]]:

@@ -27,7 +27,7 @@ from popocp.platoon import tasks as task_functions
 from popocp.platoon.pinv import METHODS
 from popocp.platoon.priority import FORMS
 from popocp.platoon.vehicles import CONTROLLERS, Controller, Holonomic, Kanayama, LookAhead
-from popocp.spec.limits import MAX_FRAMES, MAX_PLATOON_STEPS, MAX_VEHICLES
+from popocp.spec.limits import MAX_AVOIDANCE_JACOBIAN, MAX_FRAMES, MAX_PLATOON_STEPS, MAX_VEHICLES
 from popocp.spec.loading import apply_overrides
 from popocp.spec.validation import failure, package_schema, read_input, validate
 
@@ -412,6 +412,17 @@ def _waypoints(item: dict, key: str, width: int, path: tuple, fail) -> Waypoints
     return Waypoints(times, values, item.get("interpolation", "linear"))
 
 
+def _check_avoidance_size(n: int, path: tuple, fail) -> None:
+    """Refuse a ``vehicle_avoidance`` task whose dense Jacobian exceeds :data:`MAX_AVOIDANCE_JACOBIAN` numbers."""
+    rows = n * (n - 1) // 2
+    if rows * 2 * n > MAX_AVOIDANCE_JACOBIAN:
+        raise fail(
+            path,
+            f"a vehicle_avoidance task of {n:,} vehicles has a {rows:,} × {2 * n:,} Jacobian "
+            f"({rows * 2 * n:,} numbers), above {MAX_AVOIDANCE_JACOBIAN:,} (the limit)",
+        )
+
+
 def _levels(items: list, n: int, obstacles: tuple[Obstacle, ...], fail) -> tuple[StackEntry, ...]:
     levels: list[StackEntry] = []
     seen: dict[str, int] = {}
@@ -445,6 +456,7 @@ def _levels(items: list, n: int, obstacles: tuple[Obstacle, ...], fail) -> tuple
                     )
                 )
         elif kind == "vehicle_avoidance":
+            _check_avoidance_size(n, (*path, "kind"), fail)
             vehicle_task = task_functions.VehicleAvoidance(
                 float(item["threshold"]), width=float(item.get("width", 0.5)), vehicles=n
             )

@@ -12,12 +12,15 @@ Stage 2 (:func:`simulate`) lets each vehicle's controller
 
 A stage-1 run stops early (``diverged_at``) if the reference leaves the
 ``|p| < BLOWUP`` box or stops being finite, as undamped inverses near a
-singularity can make it do.
+singularity can make it do. A vehicle's state is held to the same box: if
+one leaves it or stops being finite (e.g. an absurd tracking gain), the run
+is cut to the samples before and counts as diverged in stage 2
+(:attr:`Run.diverged_at`, :attr:`Run.diverged_stage`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -59,7 +62,7 @@ class References:
         ``(K + 1, L)`` per level, ``σ_min`` of the inverted matrix and the damping used
         (``nan`` and 0 while a level has no active row).
     diverged_at
-        The time at which the run was stopped, or ``None``.
+        The time at which stage 1 was stopped, or ``None``.
     """
 
     combination: Combination
@@ -81,6 +84,18 @@ class References:
     def speed(self) -> np.ndarray:
         """``(K + 1, n)`` commanded reference speed of every vehicle."""
         return np.linalg.norm(self.velocity, axis=2)
+
+    def head(self, samples: int) -> References:
+        """The first ``samples`` samples (``diverged_at`` is kept: it is stage 1's own)."""
+        keep = slice(0, samples)
+        arrays = ("t", "position", "velocity", "errors", "activation", "sigma_min", "damping")
+        return replace(self, **{name: getattr(self, name)[keep] for name in arrays})
+
+
+def _outside(values: np.ndarray) -> np.ndarray:
+    """Per leading index, whether any of the trailing values is non-finite or at least :data:`BLOWUP` in size."""
+    flat = values.reshape(len(values), -1)
+    return ~np.all(np.isfinite(flat), axis=1) | np.any(np.abs(np.nan_to_num(flat)) >= BLOWUP, axis=1)
 
 
 def references(scenario: Scenario, combination: Combination | None = None) -> References:
@@ -120,7 +135,7 @@ def references(scenario: Scenario, combination: Combination | None = None) -> Re
         sigma_min[k], damping[k] = step.sigma_min, step.damping
         if k < steps:
             p = p + dt * velocity[k]
-            if not (np.all(np.isfinite(p)) and np.max(np.abs(p)) < BLOWUP):
+            if _outside(p[None])[0]:
                 last, diverged_at = k, (k + 1) * dt
                 break
     keep = slice(0, last + 1)
@@ -140,11 +155,27 @@ def references(scenario: Scenario, combination: Combination | None = None) -> Re
 
 @dataclass(frozen=True)
 class Run:
-    """Both stages of one scenario under one combination, and what is measured about them."""
+    """Both stages of one scenario under one combination, and what is measured about them.
+
+    Attributes
+    ----------
+    scenario
+        The scenario.
+    references
+        Stage 1, on the same samples as ``tracks``.
+    tracks
+        Stage 2, one per vehicle; cut before the first sample at which a vehicle diverged.
+    diverged_at
+        The time at which the run was stopped (stage 1 or 2), or ``None``.
+    diverged_stage
+        ``"references"`` (stage 1), ``"vehicles"`` (stage 2), or ``None``.
+    """
 
     scenario: Scenario
     references: References
     tracks: tuple[Track, ...]
+    diverged_at: float | None = None
+    diverged_stage: str | None = None
 
     @property
     def t(self) -> np.ndarray:
@@ -159,7 +190,7 @@ class Run:
     @property
     def steady(self) -> slice:
         """The samples of the last :data:`STEADY_FRACTION` of the duration (empty if the run diverged)."""
-        if self.references.diverged_at is not None:
+        if self.diverged_at is not None:
             return slice(0, 0)
         return slice(int(np.floor((1.0 - STEADY_FRACTION) * self.scenario.steps)), None)
 
@@ -210,7 +241,8 @@ class Run:
             "method": refs.combination.method,
             "damping": refs.combination.damping,
             "threshold": refs.combination.threshold,
-            "diverged_at": refs.diverged_at,
+            "diverged_at": self.diverged_at,
+            "diverged_stage": self.diverged_stage,
             "peak_reference_speed": _finite(np.max(refs.speed)),
             "peak_vehicle_speed": _finite(np.max(self.vehicle_speed)) if len(self.t) > 1 else 0.0,
         }
@@ -240,6 +272,12 @@ def _finite(value: float) -> float | None:
     return value if np.isfinite(value) else None
 
 
+def _vehicles_outside(tracks: tuple[Track, ...]) -> np.ndarray:
+    """``(K + 1,)`` whether some vehicle's state is non-finite or its position outside the :data:`BLOWUP` box."""
+    states = np.stack([tr.state for tr in tracks], axis=1)
+    return _outside(states[..., :2]) | ~np.all(np.isfinite(states.reshape(len(states), -1)), axis=1)
+
+
 def simulate(scenario: Scenario, combination: Combination | None = None) -> Run:
     """Run stage 1 and then every vehicle's stage-2 controller on its own reference.
 
@@ -255,8 +293,15 @@ def simulate(scenario: Scenario, combination: Combination | None = None) -> Run:
     Run
     """
     refs = references(scenario, combination)
-    tracks = tuple(
-        track(scenario.controller(), scenario.vehicles.initial_state(i), refs.t, *refs.vehicle(i))
-        for i in range(scenario.vehicles.count)
-    )
-    return Run(scenario, refs, tracks)
+    with np.errstate(over="ignore", invalid="ignore"):  # a vehicle that overflows is caught just below
+        tracks = tuple(
+            track(scenario.controller(), scenario.vehicles.initial_state(i), refs.t, *refs.vehicle(i))
+            for i in range(scenario.vehicles.count)
+        )
+    outside = _vehicles_outside(tracks)
+    if np.any(outside[1:]):
+        samples = int(np.argmax(outside[1:])) + 1
+        tracks = tuple(tr.head(samples) for tr in tracks)
+        return Run(scenario, refs.head(samples), tracks, samples * scenario.dt, "vehicles")
+    stage = None if refs.diverged_at is None else "references"
+    return Run(scenario, refs, tracks, refs.diverged_at, stage)

@@ -229,6 +229,16 @@ class Track:
         """``(T,)`` the vehicle's speed over each step."""
         return np.hypot(*self.command.T) if self.state.shape[1] == 2 else np.abs(self.command[:, 0])
 
+    def head(self, samples: int) -> Track:
+        """The first ``samples`` samples and the ``samples − 1`` commands between them."""
+        return Track(
+            self.t[:samples],
+            self.state[:samples],
+            self.point[:samples],
+            self.command[: samples - 1],
+            self.error[:samples],
+        )
+
 
 def track(
     controller: Controller, initial: np.ndarray, t: np.ndarray, position: np.ndarray, velocity: np.ndarray

@@ -110,6 +110,10 @@ MAX_PLATOON_STEPS = 1_000_000
 MAX_VEHICLES = 1_000
 """Most vehicles of a platoon scenario (``vehicles.positions``)."""
 
+MAX_AVOIDANCE_JACOBIAN = 25_000_000
+"""Most numbers of the dense Jacobian of a platoon's ``vehicle_avoidance`` task: pairs × 2·vehicles, i.e.
+n(n − 1)/2 × 2n for n vehicles, so at most 292 vehicles (200 MB of float64 per step) avoid each other."""
+
 MAX_FRAMES = 1_000
 """Most frames of a platoon scenario's animation (``frames``)."""
 
