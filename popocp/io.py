@@ -379,15 +379,23 @@ def read_controls_csv(
         Naming the file and line for any mismatch.
     """
     source = str(path)
-    lines = [line for line in read_text(path, MAX_CSV_BYTES, "controls file").splitlines() if line.strip()]
-    if not lines:
+    numbered = [
+        (number, line)
+        for number, line in enumerate(read_text(path, MAX_CSV_BYTES, "controls file").splitlines(), start=1)
+        if line.strip()
+    ]  # the file's own line numbers, blank lines skipped
+    if not numbered:
         raise SpecError("controls file is empty", source=source)
+    (header_line, _), *_ = numbered
+    numbers, lines = [n for n, _ in numbered], [line for _, line in numbered]
     header = [h.strip() for h in lines[0].split(",")]
     if tuple(header[:2]) != CSV_TIME_COLUMNS or sorted(header[2:]) != sorted(names):
         wanted = shorten(f"t_start,t_end,{','.join(names)}")
         if _CSV_HEADER.fullmatch(lines[0]) and len(lines[0]) <= QUOTE_LENGTH:
-            raise SpecError(f"header must be {wanted} (got {','.join(header)})", source=source, line=1)
-        raise SpecError(f"the first line is not a controls header (it must be {wanted})", source=source, line=1)
+            raise SpecError(f"header must be {wanted} (got {','.join(header)})", source=source, line=header_line)
+        raise SpecError(
+            f"the first line is not a controls header (it must be {wanted})", source=source, line=header_line
+        )
     columns = [2 + header[2:].index(name) for name in names]
     if len(lines) - 1 != intervals:
         raise SpecError(f"has {len(lines) - 1} rows, the problem has {intervals} intervals", source=source)
@@ -398,18 +406,19 @@ def read_controls_csv(
         try:
             values = [float(f) for f in fields]
         except ValueError:
-            raise SpecError("non-numeric value", source=source, line=k + 2) from None
+            raise SpecError("non-numeric value", source=source, line=numbers[k + 1]) from None
         if len(values) != len(header):
-            raise SpecError(f"expected {len(header)} values, got {len(values)}", source=source, line=k + 2)
+            raise SpecError(f"expected {len(header)} values, got {len(values)}", source=source, line=numbers[k + 1])
         if not np.allclose(values[:2], edges[k : k + 2], atol=1e-9 * max(horizon, 1.0)):
             raise SpecError(
                 f"interval [{values[0]}, {values[1]}] does not match [{edges[k]:.6g}, {edges[k + 1]:.6g}]",
                 source=source,
-                line=k + 2,
+                line=numbers[k + 1],
             )
         out[k] = [values[c] for c in columns]
     if not np.all(np.isfinite(out)):
-        raise SpecError("controls must be finite", source=source)
+        k, c = np.argwhere(~np.isfinite(out))[0]
+        raise SpecError(f"controls must be finite ({names[c]} = {out[k, c]:g})", source=source, line=numbers[k + 1])
     if bounds is not None:
         outside = (out < bounds[0]) | (out > bounds[1])
         if np.any(outside):
@@ -417,7 +426,7 @@ def read_controls_csv(
             raise SpecError(
                 f"{names[c]} = {out[k, c]:g} is outside its bounds [{bounds[0][c]:g}, {bounds[1][c]:g}]",
                 source=source,
-                line=int(k) + 2,
+                line=numbers[k + 1],
             )
     return out
 

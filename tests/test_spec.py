@@ -643,6 +643,21 @@ def good_csv(tmp_path) -> Path:
     return path
 
 
+def test_controls_csv_errors_name_the_file_s_own_line_with_blank_lines_in_it(good_csv):
+    """Blank lines are skipped, but the line named is the file's: a bad value on line 6 was reported at line 4."""
+    rows = good_csv.read_text().splitlines()
+    spaced = ["", rows[0], "", rows[1], rows[2], "   ", rows[3].replace("0.5", "oops", 1), rows[4], ""]
+    good_csv.write_text("\n".join(spaced) + "\n")
+    assert csv_error(good_csv).line == 7 and "non-numeric value" in csv_error(good_csv).reason
+    spaced[6] = rows[3].replace("0.5", "nan", 1)
+    good_csv.write_text("\n".join(spaced) + "\n")
+    error = csv_error(good_csv)
+    assert error.line == 7 and error.reason == "controls must be finite (u1 = nan)"
+    spaced[1] = rows[0].replace("u2", "v2", 1)
+    good_csv.write_text("\n".join(spaced) + "\n")
+    assert csv_error(good_csv).line == 2
+
+
 def test_controls_csv_wrong_header(good_csv):
     good_csv.write_text(good_csv.read_text().replace("u2", "v2", 1))
     error = csv_error(good_csv)
