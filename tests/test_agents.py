@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import json
+import warnings
 
 import numpy as np
 import pytest
 import scipy.linalg
 import scipy.stats
+import yaml
 
 import popocp
 from popocp.analysis.agents import simulate
 from popocp.cli import main
+from popocp.errors import SpecError
+from popocp.spec.problem import SpecWarning
 
 from .conftest import PAPER_SPEC, two_state_problem
 
@@ -181,3 +185,75 @@ def test_a_confidence_level_outside_zero_to_one_is_refused(level):
     run = few_robots(2)
     with pytest.raises(ValueError, match="the level must be a number between 0 and 1"):
         run.confidence_interval(level)
+
+
+def _paper_with_mass(mass: float, objective: dict | None = None) -> popocp.Problem:
+    """The paper's problem on 64 cells and 30 intervals, its initial density times ``mass``."""
+    data = yaml.safe_load(PAPER_SPEC.read_text())
+    stop = data["states"][2]
+    stop["initial"] = f"{mass} * ({stop['initial']})"
+    if objective is not None:
+        data["objective"] = objective
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SpecWarning)  # "initial densities integrate to 0.5, not 1"
+        problem = popocp.build_problem(data, "mass.yaml")
+        return problem.with_settings({"discretization.cells": 64, "intervals": 30, "multistart.shifts": []})
+
+
+def test_robots_carry_the_initial_mass_of_the_pde():
+    """With initial densities of mass 0.5 every robot carries 0.5/N: J, its interval, the per-term estimates and
+    the histograms are on the PDE's scale. The references: the fine PDE of the same problem, and the run of mass
+    1 (halving the sampling CDF is exact in binary, so the same seed draws the same robots)."""
+    objective = {
+        "terminal": {"weight": {"stop": "exp(-(x - 1.75)**2 / 0.02)"}},
+        "running": {"weight": {"stop": "1"}},
+    }
+    half, unit = _paper_with_mass(0.5, objective), _paper_with_mass(1.0, objective)
+    controls = np.tile([0.5, 0.2, 0.8], (30, 1))
+    run = simulate(half, controls, robots=40_000, seed=3)
+    reference = simulate(unit, controls, robots=40_000, seed=3)
+    fine = popocp.evaluate(half, controls, cells=half.discretization.fine_shape)
+    assert run.mass == pytest.approx(0.5, rel=1e-5) and run.mass == 0.5 * reference.mass
+    assert run.J_fine == pytest.approx(fine.J, rel=1e-12)
+    assert run.J_fine == pytest.approx(0.5 * reference.J_fine, rel=1e-9)  # the PDE is linear in ρ
+    weight = {row["term"]: row for row in run.terms}["running.weight"]
+    assert abs(weight["robots"] - weight["pde_fine"]) <= 2.576 * weight["standard_error"]
+    low, high = run.confidence_interval(0.99)  # of the terminal weights only: J_fine less the running weight
+    assert low <= run.J_fine - weight["pde_fine"] <= high
+    np.testing.assert_array_equal(run.final_states, reference.final_states)
+    assert run.J_mc == pytest.approx(0.5 * reference.J_mc, rel=1e-12)
+    assert run.standard_error == pytest.approx(0.5 * reference.standard_error, rel=1e-12)
+    unit_weight = {row["term"]: row for row in reference.terms}["running.weight"]
+    assert weight["robots"] == pytest.approx(0.5 * unit_weight["robots"], rel=1e-12)
+    for snapshot, unit_snapshot in zip(run.snapshots, reference.snapshots):
+        assert snapshot.l1.sum() < 0.05  # the histograms against the PDE densities
+        np.testing.assert_allclose(snapshot.density, 0.5 * unit_snapshot.density, rtol=1e-9, atol=1e-12)
+    edges = run.bin_edges
+    alive = run.final_states >= 0
+    direct = np.array(
+        [np.histogram(run.final_positions[alive & (run.final_states == i)], edges)[0] for i in range(3)]
+    ) * (run.mass / (run.robots * np.diff(edges)))
+    np.testing.assert_allclose(run.snapshots[-1].histogram, direct, rtol=1e-12, atol=1e-12)
+    assert run.summary()["initial_mass"] == run.mass and "each robot carries" in run.text()
+
+
+def test_a_target_term_is_estimated_from_the_histogram_of_the_mass():
+    """A terminal target is not linear in ρ: its plug-in value is right only with the histogram scaled by m."""
+    objective = {
+        "terminal": {"target": {"density": "exp(-(x-1.75)**2/0.02)/sqrt(0.02*pi)", "states": ["stop"]}},
+    }
+    problem = _paper_with_mass(0.5, objective)
+    run = simulate(problem, np.tile([0.5, 0.2, 0.8], (30, 1)), robots=40_000, seed=3)
+    target = {row["term"]: row for row in run.terms}["terminal.target"]
+    assert abs(target["robots"] - target["pde_fine"]) <= 0.05 * abs(target["pde_fine"])
+
+
+def test_a_zero_initial_mass_is_refused():
+    """A negative density is refused by the spec; a zero one leaves no robot to draw, in both Monte Carlos."""
+    with pytest.warns(SpecWarning, match="integrate to 0, not 1"):
+        problem = two_state_problem(initial="0", cells=20)
+    controls = np.zeros((problem.intervals, 2))
+    with pytest.raises(SpecError, match=r"states: the total initial mass .* is 0: there are no robots to draw"):
+        simulate(problem, controls, robots=100)
+    with pytest.raises(SpecError, match="the total initial mass"):
+        popocp.closed_loop(problem, robots=100, replicas=1)

@@ -85,10 +85,12 @@ def test_snapshots_are_histograms_of_the_robots_against_the_pde_on_the_bins():
     assert (x_edges.size, y_edges.size) == (17, 13)
     last = run.snapshots[-1]
     assert last.t == pytest.approx(problem.horizon) and last.histogram.shape == (2, 16, 12)
+    fine = reduced_problem(problem, cells=problem.discretization.fine_shape)
+    # every robot carries the initial mass / robots: the PDE's (0.99997 here), not 1
+    assert run.mass == pytest.approx(np.sum(fine.discretization.mass(fine.discretization.initial_state)), rel=1e-10)
     for i in range(2):  # reference: numpy's 2D histogram of the final positions
         counts = np.histogram2d(*run.final_positions[run.final_states == i].T, bins=(x_edges, y_edges))[0]
-        np.testing.assert_allclose(last.histogram[i], counts / (run.robots * 0.25 * 0.25), rtol=1e-14)
-    fine = reduced_problem(problem, cells=problem.discretization.fine_shape)
+        np.testing.assert_allclose(last.histogram[i], counts * run.mass / (run.robots * 0.25 * 0.25), rtol=1e-14)
     mass = fine.discretization.mass(fine.forward(controls)[-1].reshape(2, -1))
     np.testing.assert_allclose(last.density.sum(axis=(1, 2)) * 0.25 * 0.25, mass, rtol=1e-12)
     coarse = simulate(problem, controls, robots=50_000, seed=3, bins=(8, 6))  # bins of 2 × 2 of the default ones

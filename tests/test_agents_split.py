@@ -83,8 +83,10 @@ def test_the_chunks_combine_exactly_into_the_statistics_of_all_their_robots(with
     coordinates = [np.concatenate([p.final_positions for p in parts])]
     states = np.where(alive, final_states, 0)
     values = problem.objective.of_robots(states, coordinates, alive)
-    assert split.J_mc == pytest.approx(values.mean(), abs=1e-12)
-    assert split.standard_error == pytest.approx(values.std(ddof=1) / np.sqrt(robots), abs=1e-12)
+    mass = split.mass  # every robot carries mass/robots (the initial densities' total, not quite 1 here)
+    assert mass == agents.initial_mass(problem) == parts[0].mass
+    assert split.J_mc == pytest.approx(mass * values.mean(), abs=1e-12)
+    assert split.standard_error == pytest.approx(mass * values.std(ddof=1) / np.sqrt(robots), abs=1e-12)
     assert split.lost == sum(p.lost for p in parts) == robots - alive.sum()
 
     # the histograms: the robots of every chunk per bin, added; the last one also from the robots directly
@@ -95,7 +97,7 @@ def test_the_chunks_combine_exactly_into_the_statistics_of_all_their_robots(with
     edges = split.bin_edges
     direct = np.array(
         [np.histogram(coordinates[0][alive & (final_states == i)], edges)[0] for i in range(problem.model.n_states)]
-    ) / (robots * np.diff(edges))
+    ) * (mass / (robots * np.diff(edges)))
     np.testing.assert_allclose(split.snapshots[-1].histogram, direct, rtol=0, atol=1e-12)
 
     rows = {row["term"]: row for row in split.terms}
@@ -116,7 +118,7 @@ def test_the_chunks_combine_exactly_into_the_statistics_of_all_their_robots(with
             np.histogram(coordinates[0][alive & (final_states == i)], grid.edges)[0]
             for i in range(problem.model.n_states)
         ]
-    ) / (robots * grid.cell_volume)
+    ) * (mass / (robots * grid.cell_volume))
     expected = sum(t.value(terminal) for t in estimates.terminal_targets)
     assert rows["terminal.target"]["robots"] == pytest.approx(expected, abs=1e-12)
     motion = agents.robot_motion(problem, None)
@@ -124,10 +126,14 @@ def test_the_chunks_combine_exactly_into_the_statistics_of_all_their_robots(with
     counts = [
         agents._run_chunk(problem, controls, n, s, motion, edges_).counts for n, s in zip(sizes, chunk_seeds(seed, 3))
     ]
-    np.testing.assert_array_equal(sum(c[problem.intervals] for c in counts) / (robots * grid.cell_volume), terminal)
+    np.testing.assert_allclose(
+        sum(c[problem.intervals] for c in counts) * (mass / (robots * grid.cell_volume)), terminal, rtol=1e-15
+    )
     running = sum(
         DiscreteObjective.time_weight(k, problem.intervals)
-        * sum(t.value(sum(c[k] for c in counts) / (robots * grid.cell_volume)) for t in estimates.running_targets)
+        * sum(
+            t.value(sum(c[k] for c in counts) * (mass / (robots * grid.cell_volume))) for t in estimates.running_targets
+        )
         for k in range(problem.intervals + 1)
     )
     assert rows["running.target"]["robots"] == pytest.approx(running, abs=1e-12)
@@ -144,8 +150,10 @@ def test_in_the_plane_the_chunks_combine_too():
     positions = np.concatenate([p.final_positions for p in parts])
     alive = values >= 0
     direct = problem.objective.of_robots(np.where(alive, values, 0), list(positions.T), alive)
-    assert split.J_mc == pytest.approx(direct.mean(), abs=1e-12)
-    assert split.standard_error == pytest.approx(direct.std(ddof=1) / np.sqrt(1_000), abs=1e-12)
+    mass = agents.initial_mass(problem)  # every robot carries mass/robots
+    assert split.mass == mass
+    assert split.J_mc == pytest.approx(mass * direct.mean(), abs=1e-12)
+    assert split.standard_error == pytest.approx(mass * direct.std(ddof=1) / np.sqrt(1_000), abs=1e-12)
     np.testing.assert_allclose(
         split.snapshots[-1].histogram, sum(p.snapshots[-1].histogram for p in parts) / 2, rtol=0, atol=1e-12
     )

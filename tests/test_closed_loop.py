@@ -9,7 +9,7 @@ import pytest
 
 import popocp
 from popocp.cli import main
-from popocp.control.disturbances import Disturbances, parse_disturbances
+from popocp.control.disturbances import Disturbances, check_disturbances, parse_disturbances
 from popocp.control.receding_horizon import _replan, true_problem
 from popocp.errors import SpecError
 
@@ -169,6 +169,71 @@ def test_disturbance_parsing_and_its_errors():
     ):
         with pytest.raises(SpecError, match=message):
             parse_disturbances(problem, bad)
+
+
+@pytest.mark.parametrize(
+    "changes, parsed",
+    [
+        ({"speed_factor": (-1.0, 1.0)}, ["speed_factor.a=-1"]),
+        ({"speed_factor": (1.0, 20.0)}, ["speed_factor.b=20"]),
+        ({"speed_factor": (1.0, float("nan"))}, ["speed_factor.b=.nan"]),
+        ({"rate_factor": 0.0}, ["rate_factor=0"]),
+        ({"command_loss": 1.0}, ["command_loss=1"]),
+        ({"failure_rate": -1.0}, ["failure_rate=-1"]),
+        ({"observed_fraction": 0.0}, ["observed_fraction=0"]),
+        ({"speed_spread": 2.0}, ["speed_spread=2"]),
+        ({"initial_shift": (5.0,)}, ["initial_shift=5"]),
+        ({"rate_factor": "2"}, ["rate_factor='2'"]),
+    ],
+)
+def test_a_disturbances_object_is_checked_with_the_rules_of_the_strings(changes, parsed):
+    """A Disturbances given as such is refused with the parser's message (at the same key), not run."""
+    problem = two_state_problem()
+    with pytest.raises(SpecError) as from_strings:
+        parse_disturbances(problem, parsed)
+    given = Disturbances(**{"speed_factor": (1.0, 1.0), **changes})
+    with pytest.raises(SpecError) as from_object:
+        check_disturbances(problem, given)
+    assert (from_object.value.path, from_object.value.reason) == (from_strings.value.path, from_strings.value.reason)
+    assert "\n" not in str(from_object.value)
+
+
+def test_a_disturbances_object_of_the_wrong_shape_is_one_line(small):
+    problem, plan = small
+    for factors in ((1.0,), (1.0, 1.0, 1.0), 2.0):
+        with pytest.raises(SpecError, match=r"speed_factor: give one speed factor per state \(2: a, b\)"):
+            popocp.closed_loop(problem, plan=plan, robots=100, replicas=1, disturbances=Disturbances(factors))
+    with pytest.raises(SpecError, match=r"initial_shift: give one shift per axis \(1\)"):
+        check_disturbances(problem, Disturbances((1.0, 1.0), initial_shift=(0.1, 0.1)))
+    with pytest.raises(TypeError, match="must be a Disturbances"):
+        check_disturbances(problem, {"speed_factor": 1.0})
+    good = Disturbances((np.float64(0.5), 1), rate_factor=2, initial_shift=(np.float64(-0.2),))
+    checked = check_disturbances(problem, good)
+    assert checked == parse_disturbances(problem, ["speed_factor.a=0.5", "rate_factor=2", "initial_shift=-0.2"])
+    assert all(type(f) is float for f in (*checked.speed_factor, checked.rate_factor, *checked.initial_shift))
+    study = popocp.closed_loop(problem, plan=plan, robots=200, replicas=1, disturbances=good)
+    assert study.disturbances == checked
+
+
+def test_the_closed_loop_is_on_the_scale_of_the_initial_mass(small):
+    """Initial densities of mass 0.5: each robot carries 0.5/N, so that the open loop's J is the PDE's and the
+    observer's densities (re-plans, snapshots) carry the mass. The references: the PDE of the plan, and the same
+    robots (the same seed: halving the sampling CDF is exact) at mass 1."""
+    problem, plan = small
+    with pytest.warns(popocp.SpecWarning, match="integrate to 0.5"):
+        half = two_state_problem(cells=20, intervals=10, initial="0.5*exp(-(x-1.5)**2/(2*0.04))/sqrt(2*pi*0.04)")
+    study = popocp.closed_loop(half, plan=plan, robots=20_000, replicas=4, seed=2)
+    unit = popocp.closed_loop(problem, plan=plan, robots=20_000, replicas=4, seed=2)
+    open_loop = study.runs["open_loop"]
+    np.testing.assert_allclose(open_loop.J, 0.5 * unit.runs["open_loop"].J, rtol=1e-12)
+    np.testing.assert_allclose(open_loop.snapshots, 0.5 * unit.runs["open_loop"].snapshots, rtol=1e-12)
+    pde = popocp.evaluate(half, plan.controls)
+    assert pde.J == pytest.approx(0.5 * popocp.evaluate(problem, plan.controls).J, rel=1e-9)
+    assert abs(open_loop.J.mean() - pde.J) < 4 * open_loop.J.std(ddof=1) / 2 + 5e-3
+    # the re-plans from densities of mass 0.5 keep the plan's J on the PDE's scale
+    closed = study.runs["closed_loop"]
+    assert popocp.evaluate(half, closed.schedule).J == pytest.approx(pde.J, abs=5e-3)
+    np.testing.assert_allclose(closed.snapshots.sum(axis=(1, 2)) * half.grid().dx, 0.5, atol=1e-9)
 
 
 @pytest.mark.parametrize(

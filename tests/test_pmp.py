@@ -132,3 +132,42 @@ def test_finer_check_grid_is_used(paper_optimum):
     report = check(paper_optimum, options=CheckOptions(cells=200))
     assert report.cells == 200
     assert report.J == pytest.approx(paper_optimum.J_fine, rel=2e-3)
+
+
+@pytest.mark.parametrize(
+    "keywords, error, message",
+    [
+        ({"rtol": 1e9}, ValueError, r"rtol must be a number in \(0, 1\) \(got 1000000000.0\)"),
+        ({"rtol": float("nan")}, ValueError, r"rtol must be a number in \(0, 1\) \(got nan\)"),
+        ({"rtol": 0.0}, ValueError, "rtol must be a number in"),
+        ({"rtol": "1e-3"}, TypeError, "rtol must be a number"),
+        ({"bound_tol": 0.5}, ValueError, r"bound_tol must be a number in \(0, 0.5\)"),
+        ({"bound_tol": -1e-3}, ValueError, "bound_tol must be a number in"),
+        ({"multiplier_rtol": float("inf")}, ValueError, "multiplier_rtol must be a number in"),
+        ({"multiplier_rtol": True}, TypeError, "multiplier_rtol must be a number"),
+        ({"substeps": 0}, ValueError, r"substeps must be from 1 to 1,000,000 \(got 0\)"),
+        ({"substeps": -3}, ValueError, r"substeps must be from 1 to 1,000,000 \(got -3\)"),
+        ({"substeps": 10**7}, ValueError, "substeps must be from 1 to 1,000,000"),
+        ({"substeps": 2.0}, TypeError, r"substeps must be a whole number \(got 2.0\)"),
+        ({"singular_intervals": 0}, ValueError, "singular_intervals must be from 1 to"),
+        ({"cells": 0}, ValueError, r"cells must be >= 1 \(got 0\)"),
+        ({"cells": "64"}, TypeError, "cells must be a whole number"),
+    ],
+)
+def test_bad_check_options_are_refused_in_one_line(keywords, error, message):
+    with pytest.raises(error, match=message) as raised:
+        CheckOptions(**keywords)
+    assert type(raised.value) is error and "\n" not in str(raised.value)
+
+
+def test_check_takes_check_options_only(paper_optimum):
+    with pytest.raises(TypeError, match=r"check\(\) takes options=CheckOptions\(...\) \(got str 'x'\)"):
+        check(paper_optimum, options="x")
+    with pytest.raises(TypeError, match="got dict"):
+        check(paper_optimum, options={"rtol": 1e-3})
+
+
+def test_the_check_options_ranges_are_open_ends():
+    """Values just inside every range are accepted, as numpy numbers too."""
+    options = CheckOptions(cells=np.int64(64), substeps=1, rtol=0.999, bound_tol=0.499, multiplier_rtol=np.float64(0.5))
+    assert (options.substeps, options.rtol, options.bound_tol) == (1, 0.999, 0.499)

@@ -67,7 +67,15 @@ state and cell from the cell masses on a fine sampling grid (``SAMPLING_CELLS``
 cells on an interval, ``PLANE_SAMPLING_CELLS`` per axis in the plane), then
 uniformly inside the cell.
 
-The empirical J is the mean of ``w_{q_T}(p_T)`` over all robots (lost ones
+**Mass.** The PDE carries the total initial mass ``m = Σ_q ∫ ρ_q(0)`` (1 for a
+probability density, the paper's case), the robots are drawn from the densities
+normalised to 1: every robot stands for the mass ``m/N`` (:func:`initial_mass`,
+the sampling grid's cell averages clipped at 0). Every statistic of the robots
+that is compared with the PDE is scaled by m: the empirical J, its standard
+error and intervals, the estimates of the other objective terms and the
+histograms. A non-positive total mass (no robot to draw) is refused.
+
+The empirical J is m times the mean of ``w_{q_T}(p_T)`` over all robots (lost ones
 contribute 0), with Student-t confidence intervals (robots − 1 degrees of freedom). Snapshots
 compare histograms of every state's robots (on intervals, or rectangles in
 the plane) with the PDE density of the fine grid averaged over the same bins.
@@ -146,7 +154,8 @@ class Snapshot:
         Time of the snapshot.
     histogram
         Robots of each state per bin, divided by the bin's length (interval) or
-        area (plane) and by the number of robots: ``(N, bins)`` on an interval,
+        area (plane) and by the number of robots, times the total initial mass
+        (:func:`initial_mass`): ``(N, bins)`` on an interval,
         ``(N, bins_x, bins_y)`` in the plane (``histogram[i, a, b]`` is the bin
         ``[x_a, x_{a+1}] × [y_b, y_{b+1}]``).
     density
@@ -170,7 +179,7 @@ class AgentSimulation:
     problem, robots, seed
         What was simulated: the problem, the number of robots and the seed (an integer or a SeedSequence).
     J_mc, standard_error
-        Mean terminal weight of the robots and its standard error.
+        Mean terminal weight of the robots times the total initial mass ``mass``, and its standard error.
     J, J_fine
         J of the same controls from the PDE on the spec's grid and on the grid
         ``fine_factor`` times finer per axis (``fine_cells`` cells in all).
@@ -195,6 +204,9 @@ class AgentSimulation:
         the step ended in which its noisy path crossed an outflow wall); None for a run of several chunks.
     chunks
         How many chunks the robots were simulated in (:func:`simulate`).
+    mass
+        The total initial mass m of the PDE's densities (:func:`initial_mass`): each robot stands for ``m/N``,
+        and ``J_mc``, ``standard_error``, ``terms`` and the histograms are scaled by it.
     """
 
     problem: Problem
@@ -216,6 +228,7 @@ class AgentSimulation:
     final_positions: np.ndarray | None = field(repr=False, default=None)
     terms: tuple[dict[str, Any], ...] = ()
     chunks: int = 1
+    mass: float = 1.0
 
     def confidence_interval(self, level: float = 0.95) -> tuple[float, float]:
         """Confidence interval of the empirical J at ``level`` (Student's t, ``robots − 1`` degrees of freedom).
@@ -237,6 +250,7 @@ class AgentSimulation:
             "robots": self.robots,
             "seed": _seed_json(self.seed),
             "chunks": self.chunks,
+            "initial_mass": self.mass,
             "exact": self.exact,
             "dt": self.dt,
             "scheme": self.scheme,
@@ -275,6 +289,16 @@ class AgentSimulation:
                 f" {'inside' if low99 <= self.J_fine <= high99 else 'OUTSIDE'} the 99% interval"
             ),
             f"lost         {self.lost} robots left the domain ({self.lost / self.robots:.2e})",
+            *(
+                []
+                if self.mass == 1.0
+                else [
+                    (
+                        f"mass         the initial densities integrate to {self.mass:.6g}: "
+                        f"each robot carries {self.mass / self.robots:.3g}"
+                    )
+                ]
+            ),
             f"wall time    {self.wall_time_s:.2f} s",
             "L1(histogram − density) per snapshot: "
             + "; ".join(
@@ -404,7 +428,8 @@ def simulate(
         :data:`~popocp.spec.limits.MAX_HISTOGRAM_BINS` in all, or for ``robots``, ``seed``, ``dt`` or ``chunk``
         that :func:`check_arguments` refuses.
     SpecError
-        If an initial density's cell averages on the sampling grid are not finite, or a rate profile or a
+        If an initial density's cell averages on the sampling grid are not finite or their total mass is not
+        positive (:func:`initial_mass`), or a rate profile or a
         diffusion is negative or not finite, or a profile exceeds its bound where a robot is (:class:`Zones`);
         for bad ``workers`` or ``scheduler`` (:func:`~popocp.studies.executor.check_workers`); with several
         chunks, these name the chunk.
@@ -416,6 +441,7 @@ def simulate(
     chunk = CHUNK_ROBOTS if chunk is None else chunk
     check_arguments(problem, robots, seed, dt, chunk)
     edges = _bin_edges(problem, bins)
+    mass = initial_mass(problem)
     sizes = chunk_sizes(robots, chunk)
     if len(sizes) > 1:
         from popocp.studies.executor import Executor, check_workers
@@ -442,13 +468,13 @@ def simulate(
     fine_states = fine.forward(controls)
     snapshot_index = _snapshot_index(problem)
     snapshots = tuple(
-        _snapshot(k * problem.interval, counts, edges, fine, fine_states[k], robots)
+        _snapshot(k * problem.interval, counts, edges, fine, fine_states[k], robots, mass)
         for k, counts in zip(snapshot_index, total.snapshots)
     )
     terms = (
         ()
         if total.counts is None
-        else _TermEstimates(problem, 0).summary(fine, fine_states, total.per_robot, total.counts, robots)
+        else _TermEstimates(problem, 0).summary(fine, fine_states, total.per_robot, total.counts, robots, mass)
     )
     coarse = evaluate(problem, controls)
     J_fine = fine.objective.terminal_value(fine_states[-1])
@@ -459,8 +485,8 @@ def simulate(
         problem=problem,
         robots=robots,
         seed=seed,
-        J_mc=total.values.mean,
-        standard_error=total.values.standard_error,
+        J_mc=mass * total.values.mean,
+        standard_error=mass * total.values.standard_error,
         J=coarse.J,
         J_fine=J_fine,
         fine_cells=fine.discretization.grid.size,
@@ -475,6 +501,7 @@ def simulate(
         final_states=total.final_states,
         final_positions=None if positions is None else positions[:, 0] if problem.dimension == 1 else positions,
         chunks=len(sizes),
+        mass=mass,
     )
 
 
@@ -987,19 +1014,20 @@ class _TermEstimates:
         cells = bin_index([c[alive] for c in coordinates], tuple(axis.edges for axis in self.grid.axes))
         return np.bincount(state[alive] * size + cells, minlength=self.problem.model.n_states * size)
 
-    def plugins(self, counts: dict[int, np.ndarray], robots: int) -> tuple[float, float]:
+    def plugins(self, counts: dict[int, np.ndarray], robots: int, mass: float) -> tuple[float, float]:
         """The plug-in values of the running and the terminal target terms from the histograms ``counts``.
 
         ``counts`` maps the interval boundaries k that :meth:`record` kept to the robots per state and cell (of
-        every chunk, summed); ``robots`` is how many robots there were in all. The density is
-        ``counts / (robots |cell|)``, and the running terms are summed with the trapezoid weights over k.
+        every chunk, summed); ``robots`` is how many robots there were in all, each of mass ``mass/robots``.
+        The density is ``mass counts / (robots |cell|)``, and the running terms are summed with the trapezoid
+        weights over k.
         """
         from popocp.optimize.objective import DiscreteObjective
 
         intervals = self.problem.intervals
         running = final = 0.0
         for k in sorted(counts):
-            density = counts[k] / (robots * self.grid.cell_volume)
+            density = counts[k] * (mass / robots) / self.grid.cell_volume
             running += DiscreteObjective.time_weight(k, intervals) * sum(t.value(density) for t in self.running_targets)
             if k == intervals:
                 final = sum(t.value(density) for t in self.terminal_targets)
@@ -1012,21 +1040,23 @@ class _TermEstimates:
         per_robot: _Moments | None,
         counts: dict[int, np.ndarray],
         robots: int,
+        mass: float,
     ) -> tuple[dict[str, Any], ...]:
         """Per kind of term: the robots' value (with a standard error where it is a mean) and the fine PDE's.
 
         ``per_robot`` are the moments of the running weights' per-robot sums and ``counts`` the histograms
-        (:meth:`plugins`) of all ``robots``, from every chunk.
+        (:meth:`plugins`) of all ``robots``, from every chunk; the robots' values are scaled by the total
+        initial mass ``mass`` (:func:`initial_mass`).
         """
-        running_plugin, final_plugin = self.plugins(counts, robots)
+        running_plugin, final_plugin = self.plugins(counts, robots, mass)
         objective = fine.objective
         rows = []
         if self.weights:
             rows.append(
                 {
                     "term": "running.weight",
-                    "robots": cast("_Moments", per_robot).mean,  # given with running weights
-                    "standard_error": cast("_Moments", per_robot).standard_error,
+                    "robots": mass * cast("_Moments", per_robot).mean,  # given with running weights
+                    "standard_error": mass * cast("_Moments", per_robot).standard_error,
                     "pde_fine": objective.running_value(fine_states, linear=True),
                 }
             )
@@ -1240,18 +1270,56 @@ def _bin_counts(dimension: int, bins: object) -> tuple[int, ...]:
     return checked
 
 
-def initial_robots(problem: Problem, robots: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """States ``(robots,)`` and positions ``(robots, D)`` drawn from the initial densities."""
+def initial_mass(problem: Problem) -> float:
+    """The total initial mass ``m = Σ_q ∫ ρ_q(0)`` the robots stand for: ``m/N`` each (module docstring).
+
+    It is the mass of the distribution the robots are drawn from: the initial densities' cell averages on the
+    sampling grid, clipped at 0.
+
+    Raises
+    ------
+    SpecError
+        If an initial density's cell averages on the sampling grid are not finite, or their total is not
+        positive (there is no robot to draw).
+    """
+    grid, cdf = _initial_cdf(problem)
+    return float(cdf[-1] * grid.cell_volume)
+
+
+def _initial_cdf(problem: Problem) -> tuple[Grid | PlaneGrid, np.ndarray]:
+    """The sampling grid and the cumulated cell averages of every state's initial density on it, states in order.
+
+    Raises
+    ------
+    SpecError
+        As :func:`initial_mass`.
+    """
     grid = problem.grid(SAMPLING_CELLS if problem.dimension == 1 else PLANE_SAMPLING_CELLS)
+    label = f"{grid_label(grid.shape)}-cell sampling grid"
     masses = []
     for i, (s, density) in enumerate(zip(problem.states, problem.model.initial_densities)):
         masses.append(_sampling_masses(grid, s.initial, density))
         if not np.all(np.isfinite(masses[-1])):
-            raise problem.error(
-                ("states", i, "initial"),
-                f"cell averages are not finite on the {grid_label(grid.shape)}-cell sampling grid",
-            )
+            raise problem.error(("states", i, "initial"), f"cell averages are not finite on the {label}")
     cdf = np.cumsum(np.concatenate(masses))
+    if not cdf[-1] > 0:
+        raise problem.error(
+            ("states",),
+            f"the total initial mass (every state's initial density, clipped at 0, on the {label}) is "
+            f"{float(cdf[-1] * grid.cell_volume):.6g}: there are no robots to draw; give a state a positive initial",
+        )
+    return grid, cdf
+
+
+def initial_robots(problem: Problem, robots: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """States ``(robots,)`` and positions ``(robots, D)`` drawn from the initial densities normalised to 1.
+
+    Raises
+    ------
+    SpecError
+        As :func:`initial_mass`.
+    """
+    grid, cdf = _initial_cdf(problem)
     picks = np.searchsorted(cdf, rng.random(robots) * cdf[-1], side="right")
     picks = np.minimum(picks, cdf.size - 1)
     state, cell = np.divmod(picks, grid.size)
@@ -1511,15 +1579,16 @@ def _snapshot(
     fine: ReducedProblem,
     fine_state: np.ndarray,
     robots: int,
+    mass: float,
 ) -> Snapshot:
-    """The histograms of ``counts`` (:func:`_snapshot_counts`, of all ``robots``) against the fine PDE density
-    averaged over the bins."""
+    """The histograms of ``counts`` (:func:`_snapshot_counts`, of all ``robots``, each of mass ``mass/robots``)
+    against the fine PDE density averaged over the bins."""
     grid = fine.discretization.grid
     n_states = fine.discretization.model.n_states
     shape = tuple(e.size - 1 for e in edges)
     bins = math.prod(shape)
     volume = functools.reduce(np.multiply.outer, [np.diff(e) for e in edges])  # bin lengths or areas, `shape`
-    histogram = counts / (robots * volume)
+    histogram = counts * (mass / robots) / volume
     # PDE density averaged over each bin: the masses of the fine cells summed into the bins of their centres
     masses = fine_state.reshape(n_states, -1) * grid.cell_volume
     centres = [c.ravel() for c in np.meshgrid(*(axis.centers for axis in grid.axes), indexing="ij")]

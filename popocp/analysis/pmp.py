@@ -28,18 +28,20 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
+import numbers
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from popocp.errors import SpecError
+from popocp.errors import SpecError, quote, whole_number
 from popocp.optimize.reduced import ReducedProblem
 from popocp.optimize.registry import NLP_SOLVERS
 from popocp.optimize.result import Result, problem_and_controls
 from popocp.optimize.solve import reduced_problem
 from popocp.optimize.switching import switching_times
-from popocp.spec.limits import MAX_RK4_STEPS, MAX_STATE_VALUES
+from popocp.spec.limits import MAX_INTERVALS, MAX_RK4_STEPS, MAX_STATE_VALUES
 from popocp.spec.problem import Problem
 
 MULTIPLIER_CONVENTION = (
@@ -51,24 +53,43 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
 
+#: The upper end of ``CheckOptions.rtol`` and ``multiplier_rtol`` (excluded): a relative tolerance of 1 or more
+#: would accept any switching function as zero, any multipliers as the adjoint.
+MAX_RELATIVE_TOLERANCE = 1.0
+
+#: The upper end of ``CheckOptions.bound_tol`` (excluded): beyond half the control's range a value would be on
+#: both bounds at once.
+MAX_BOUND_TOLERANCE = 0.5
+
+
 @dataclass(frozen=True)
 class CheckOptions:
-    """Tolerances of the checker.
+    """Tolerances of the checker, checked when made.
 
     Attributes
     ----------
     cells
-        Grid for the check (default: the solve's grid).
+        Grid for the check: a whole number >= 1 of cells per axis (default None: the solve's grid).
     substeps
-        Minimum number of time samples of I per control interval.
+        Minimum number of time samples of I per control interval, a whole number from 1 to
+        :data:`~popocp.spec.limits.MAX_RK4_STEPS` (the check keeps every sample: its memory grows with it).
     rtol
-        ``|I|`` below ``rtol × max|Ī|`` counts as zero.
+        ``|I|`` below ``rtol × max|Ī|`` counts as zero; in (0, :data:`MAX_RELATIVE_TOLERANCE`).
     bound_tol
-        A control within ``bound_tol × (max − min)`` of a bound is on it.
+        A control within ``bound_tol × (max − min)`` of a bound is on it; in (0, :data:`MAX_BOUND_TOLERANCE`).
     singular_intervals
-        Minimum length, in intervals, of a candidate singular arc.
+        Minimum length, in intervals, of a candidate singular arc, a whole number from 1 to
+        :data:`~popocp.spec.limits.MAX_INTERVALS`.
     multiplier_rtol
-        Largest accepted relative difference between multipliers and adjoint.
+        Largest accepted relative difference between multipliers and adjoint; in
+        (0, :data:`MAX_RELATIVE_TOLERANCE`).
+
+    Raises
+    ------
+    TypeError
+        For a count that is not a whole number, or a tolerance that is not a real number.
+    ValueError
+        For a value outside its range (a NaN or infinite tolerance included).
     """
 
     cells: int | None = None
@@ -77,6 +98,40 @@ class CheckOptions:
     bound_tol: float = 1e-3
     singular_intervals: int = 3
     multiplier_rtol: float = 1e-4
+
+    def __post_init__(self) -> None:
+        """Refuse an option of the wrong type or outside its range (the class docstring)."""
+        if self.cells is not None:
+            _check_count("cells", self.cells, 1)
+        _check_count("substeps", self.substeps, 1, MAX_RK4_STEPS)
+        _check_count("singular_intervals", self.singular_intervals, 1, MAX_INTERVALS)
+        for name, value, high in (
+            ("rtol", self.rtol, MAX_RELATIVE_TOLERANCE),
+            ("bound_tol", self.bound_tol, MAX_BOUND_TOLERANCE),
+            ("multiplier_rtol", self.multiplier_rtol, MAX_RELATIVE_TOLERANCE),
+        ):
+            if not isinstance(value, numbers.Real) or isinstance(value, bool):
+                raise TypeError(f"CheckOptions: {name} must be a number (got {quote(value)})")
+            if not (math.isfinite(value) and 0 < value < high):
+                raise ValueError(f"CheckOptions: {name} must be a number in (0, {high:g}) (got {quote(value)})")
+
+
+def _check_count(name: str, value: object, low: int, high: int | None = None) -> None:
+    """Refuse an option of :class:`CheckOptions` that is not a whole number from ``low`` to ``high`` (if any).
+
+    Raises
+    ------
+    TypeError
+        If ``value`` is not a whole number.
+    ValueError
+        If it is outside the range.
+    """
+    if not whole_number(value):
+        raise TypeError(f"CheckOptions: {name} must be a whole number (got {quote(value)})")
+    number = int(value)  # type: ignore[call-overload]  # an Integral, checked above
+    if number < low or (high is not None and number > high):
+        allowed = f">= {low}" if high is None else f"from {low} to {high:,}"
+        raise ValueError(f"CheckOptions: {name} must be {allowed} (got {number})")
 
 
 @dataclass(frozen=True)
@@ -256,7 +311,7 @@ def check(
         Where ``multipliers`` came from (:attr:`popocp.Result.multipliers_source`); only an NLP solver's
         are compared with the adjoint (a ``"discrete adjoint"`` is the adjoint).
     options
-        Grid and tolerances.
+        Grid and tolerances (a :class:`CheckOptions`).
 
     Returns
     -------
@@ -265,12 +320,14 @@ def check(
     Raises
     ------
     TypeError
-        If ``source`` is neither a Result nor a Problem.
+        If ``source`` is neither a Result nor a Problem, or ``options`` is not a :class:`CheckOptions`.
     SpecError
         For ``controls`` that :meth:`Problem.checked_controls` refuses, or if the checker's trajectory, which
         keeps every RK4 step, would exceed :data:`~popocp.spec.limits.MAX_STATE_VALUES` numbers or
         :data:`~popocp.spec.limits.MAX_RK4_STEPS` steps (``--cells`` or the spec's grid too fine).
     """
+    if not isinstance(options, CheckOptions):
+        raise TypeError(f"check() takes options=CheckOptions(...) (got {type(options).__name__} {quote(options)})")
     problem, controls = problem_and_controls(source, controls, "check()")
     if isinstance(source, Result):
         multipliers, multipliers_source = source.multipliers, source.multipliers_source

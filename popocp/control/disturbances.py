@@ -37,8 +37,9 @@ open-loop and closed-loop policies see the same draws (common random numbers):
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 from popocp.errors import SpecError, quote
@@ -129,6 +130,17 @@ class Disturbances:
         return ", ".join(parts) or "nominal"
 
 
+#: The range of every number of a :class:`Disturbances` but ``initial_shift`` (within ± the axis's length):
+#: ``(low, high, low_closed, high_closed)``; ``speed_factor``'s is that of each state's factor.
+RANGES: dict[str, tuple[float, float, bool, bool]] = {
+    "speed_factor": (MIN_FACTOR, MAX_FACTOR, True, True),
+    "speed_spread": (0.0, 1.0, True, True),
+    "rate_factor": (MIN_FACTOR, MAX_FACTOR, True, True),
+    "command_loss": (0.0, 1.0, True, False),
+    "failure_rate": (0.0, MAX_FAILURE_RATE, True, True),
+    "observed_fraction": (0.0, 1.0, False, True),
+}
+
 #: The keys of ``--disturb`` and of the spec's ``closed_loop.disturbances``, with what each allows.
 KEYS: dict[str, str] = {
     "speed_factor": f"a number in [{MIN_FACTOR:g}, {MAX_FACTOR:g}], or speed_factor.<state>",
@@ -161,37 +173,83 @@ def parse_disturbances(
         if name == "speed_factor":
             if isinstance(value, Mapping):  # the spec's form {left: 0.8}
                 for sub, number in value.items():
-                    factors[_state(problem, sub, source, key)] = _number(
-                        number, MIN_FACTOR, MAX_FACTOR, True, True, source, f"{key}.{sub}"
-                    )
+                    factors[_state(problem, sub, source, key)] = _number(number, name, source, f"{key}.{sub}")
             elif state:
-                factors[_state(problem, state, source, key)] = _number(
-                    value, MIN_FACTOR, MAX_FACTOR, True, True, source, key
-                )
+                factors[_state(problem, state, source, key)] = _number(value, name, source, key)
             else:
-                factors = [_number(value, MIN_FACTOR, MAX_FACTOR, True, True, source, key)] * len(problem.states)
+                factors = [_number(value, name, source, key)] * len(problem.states)
         elif name == "initial_shift":
             shifts = value if isinstance(value, list) else [value] * problem.dimension
-            if len(shifts) != problem.dimension:
-                raise SpecError(
-                    f"give one shift per axis ({problem.dimension}), or one number", source=source, path=key
-                )
-            lengths = [high - low for low, high in problem.domain]
-            values[name] = tuple(
-                _number(s, -length, length, True, True, source, key) for s, length in zip(shifts, lengths)
-            )
+            values[name] = _shifts(problem, shifts, source, key)
         else:
-            low, high, low_closed, high_closed = {
-                "speed_spread": (0.0, 1.0, True, True),
-                "rate_factor": (MIN_FACTOR, MAX_FACTOR, True, True),
-                "command_loss": (0.0, 1.0, True, False),
-                "failure_rate": (0.0, MAX_FAILURE_RATE, True, True),
-                "observed_fraction": (0.0, 1.0, False, True),
-            }[name]
-            values[name] = _number(value, low, high, low_closed, high_closed, source, key)
+            values[name] = _number(value, name, source, key)
     return Disturbances(
         speed_factor=tuple(factors), initial_shift=values.pop("initial_shift", (0.0,) * problem.dimension), **values
     )
+
+
+def check_disturbances(problem: Problem, disturbances: Disturbances, source: str = "Disturbances") -> Disturbances:
+    """A :class:`Disturbances` given as such, checked against ``problem`` by the rules of :func:`parse_disturbances`.
+
+    Parameters
+    ----------
+    problem
+        The problem the disturbances act on (its states and axes).
+    disturbances
+        The disturbances to check.
+    source
+        Where they came from, for the messages.
+
+    Returns
+    -------
+    Disturbances
+        The same settings, every number a float.
+
+    Raises
+    ------
+    TypeError
+        If ``disturbances`` is not a :class:`Disturbances`.
+    SpecError
+        For a ``speed_factor`` that is not one number per state, an ``initial_shift`` that is not one number per
+        axis, or a number outside what :data:`KEYS` allows (the message of :func:`parse_disturbances`, at the
+        state's key ``speed_factor.<state>``).
+    """
+    if not isinstance(disturbances, Disturbances):
+        raise TypeError(f"disturbances must be a Disturbances (got {type(disturbances).__name__})")
+    names = problem.state_names
+    factors = disturbances.speed_factor
+    if not isinstance(factors, (tuple, list)) or len(factors) != len(names):
+        got = f"{len(factors)}" if isinstance(factors, (tuple, list)) else quote(factors)
+        raise SpecError(
+            f"give one speed factor per state ({len(names)}: {', '.join(names)}), got {got}",
+            source=source,
+            path="speed_factor",
+        )
+    shifts = disturbances.initial_shift
+    if not isinstance(shifts, (tuple, list)):
+        raise SpecError(
+            f"give one shift per axis ({problem.dimension}), got {quote(shifts)}", source=source, path="initial_shift"
+        )
+    scalars = {
+        f.name: _number(getattr(disturbances, f.name), f.name, source, f.name)
+        for f in fields(Disturbances)
+        if f.name in RANGES and f.name != "speed_factor"
+    }
+    return Disturbances(
+        speed_factor=tuple(
+            _number(f, "speed_factor", source, f"speed_factor.{state}") for f, state in zip(factors, names)
+        ),
+        initial_shift=_shifts(problem, shifts, source, "initial_shift"),
+        **scalars,
+    )
+
+
+def _shifts(problem: Problem, shifts: list[Any] | tuple[Any, ...], source: str, key: str) -> tuple[float, ...]:
+    """The initial shifts, one per axis, each within ± the axis's length."""
+    if len(shifts) != problem.dimension:
+        raise SpecError(f"give one shift per axis ({problem.dimension}), or one number", source=source, path=key)
+    lengths = [high - low for low, high in problem.domain]
+    return tuple(_in_range(s, -length, length, True, True, source, key) for s, length in zip(shifts, lengths))
 
 
 def _split(text: str, source: str) -> tuple[str, Any]:
@@ -214,9 +272,15 @@ def _state(problem: Problem, name: Any, source: str, key: str) -> int:
     return problem.state_names.index(name)
 
 
-def _number(value: Any, low: float, high: float, low_closed: bool, high_closed: bool, source: str, key: str) -> float:
+def _number(value: Any, name: str, source: str, key: str) -> float:
+    """``value`` as a float if it is in the range :data:`RANGES` gives ``name``, else a SpecError at ``key``."""
+    return _in_range(value, *RANGES[name], source, key)
+
+
+def _in_range(value: Any, low: float, high: float, low_closed: bool, high_closed: bool, source: str, key: str) -> float:
+    """``value`` as a float if it is a real number in the range, else a SpecError at ``key``."""
     allowed = f"{'[' if low_closed else '('}{low:g}, {high:g}{']' if high_closed else ')'}"
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise SpecError(f"must be a number in {allowed}, got {quote(value)}", source=source, path=key)
     number = float(value)
     inside = (low <= number if low_closed else low < number) and (number <= high if high_closed else number < high)

@@ -23,8 +23,9 @@ stream, spawned by :class:`numpy.random.SeedSequence`), so that the
 difference between them is the policy, not the noise. The jump times are drawn
 from one more stream, equal in both until their rates differ.
 
-J of a replica is the mean terminal weight of its robots (eq. (3)), as in
-:func:`popocp.simulate`. The confidence intervals are over the replicas
+J of a replica is the mean terminal weight of its robots (eq. (3)) times the total
+initial mass, as in :func:`popocp.simulate` (each robot stands for mass/robots; the
+observer's densities and the snapshots are scaled alike). The confidence intervals are over the replicas
 (Student's t), and the change from open loop is the paired difference per
 replica, which common random numbers make precise.
 
@@ -47,8 +48,21 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from popocp._version import __version__
-from popocp.analysis.agents import Motion, advance, initial_robots, inside, robot_motion, student_interval
-from popocp.control.disturbances import MIN_SPEED_MULTIPLIER, Disturbances, parse_disturbances
+from popocp.analysis.agents import (
+    Motion,
+    advance,
+    initial_mass,
+    initial_robots,
+    inside,
+    robot_motion,
+    student_interval,
+)
+from popocp.control.disturbances import (
+    MIN_SPEED_MULTIPLIER,
+    Disturbances,
+    check_disturbances,
+    parse_disturbances,
+)
 from popocp.control.observers import check_states_distinguishable, estimate_density, fit_speed_scale, infer_states
 from popocp.errors import SpecError, whole_number
 from popocp.io import file_hashes, write_controls_csv, write_directory, write_json
@@ -85,7 +99,7 @@ class PolicyRun:
     Attributes
     ----------
     J
-        ``(replicas,)`` the robots' mean terminal weight per replica.
+        ``(replicas,)`` the robots' mean terminal weight per replica, times the total initial mass.
     schedule
         ``(K, C)`` the rates broadcast in replica 0.
     snapshots
@@ -353,7 +367,10 @@ def closed_loop(
     TypeError
         If ``problem`` is not a :class:`~popocp.Problem`.
     SpecError
-        For a bad setting (:func:`check_settings`), a bad ``workers`` or ``scheduler``
+        For a non-positive total initial mass (:func:`~popocp.analysis.agents.initial_mass`), a bad setting
+        (:func:`check_settings`), bad disturbances
+        (:func:`~popocp.control.disturbances.parse_disturbances`,
+        :func:`~popocp.control.disturbances.check_disturbances`), a bad ``workers`` or ``scheduler``
         (:func:`~popocp.studies.executor.check_workers`), or a cluster that cannot be reached.
     RuntimeError
         If a replica raised on a worker (its number and the message): a study with a missing replica is not
@@ -397,7 +414,9 @@ def closed_loop(
                 path="disturbances",
             )
         disturbances = items
-    if not isinstance(disturbances, Disturbances):
+    if isinstance(disturbances, Disturbances):
+        disturbances = check_disturbances(problem, disturbances)
+    else:
         pairs = [f"{k}={v}" for k, v in _flat(spec.get("disturbances", {}))]
         if pairs:  # the spec's own, checked alone first, so that an error in them names the spec
             with _blaming_the_spec(problem, ("disturbances",), None):
@@ -408,6 +427,7 @@ def closed_loop(
         disturbances = parse_disturbances(problem, pairs)
     with _blaming_the_spec(problem, (), from_spec):
         check_settings(problem, robots, replicas, replan_every, seed, observe, estimate)
+    initial_mass(problem)  # refuses a non-positive mass (no robots to draw) before the plan is solved
     workers = check_workers(1 if workers is None and scheduler is None else workers, scheduler, source="closed loop")
     if workers is not None:  # a local worker per replica at most: the others would have nothing to do
         workers = min(workers, replicas)
@@ -635,8 +655,13 @@ def _on_executor(
 
 @dataclass(frozen=True)
 class _Swarm:
-    """One replica's robots and every exogenous random draw, shared by the policies (common random numbers)."""
+    """One replica's robots and every exogenous random draw, shared by the policies (common random numbers).
 
+    ``mass`` is the total initial mass of the densities (:func:`~popocp.analysis.agents.initial_mass`): every
+    robot stands for ``mass/robots``, so that J and the estimated densities are on the PDE's scale.
+    """
+
+    mass: float
     state: np.ndarray
     positions: np.ndarray
     speed: np.ndarray | None
@@ -656,7 +681,7 @@ class _Swarm:
         failure = np.full(robots, np.inf)
         if disturbances.failure_rate:
             failure = np.random.default_rng(streams["failure"]).exponential(1.0 / disturbances.failure_rate, robots)
-        return cls(state, positions, speed, failure, streams)
+        return cls(initial_mass(problem), state, positions, speed, failure, streams)
 
 
 def _run(
@@ -704,7 +729,7 @@ def _run(
                     states = infer_states(problem, displacement, delta)
                 if policy == "closed_loop_estimated":
                     fit = fit_speed_scale(problem, states, displacement, delta, fit)
-            density = estimate_density(
+            density = swarm.mass * estimate_density(
                 problem, states, [c[seen] for c in coordinates], robots, disturbances.observed_fraction
             )
             start = time.perf_counter()
@@ -734,12 +759,13 @@ def _run(
             )
         if k + 1 in snapshot_at:
             snapshots.append(
-                estimate_density(problem, state[alive], [c[alive] for c in coordinates], robots, 1.0).reshape(
+                swarm.mass
+                * estimate_density(problem, state[alive], [c[alive] for c in coordinates], robots, 1.0).reshape(
                     len(problem.states), -1
                 )
             )
     values = problem.objective.of_robots(state, coordinates, alive)  # plan now holds what was broadcast
-    return float(values.mean()), plan, np.array(snapshots), replan_times, None if fit is None else fit[0]
+    return swarm.mass * float(values.mean()), plan, np.array(snapshots), replan_times, None if fit is None else fit[0]
 
 
 def _replan(
