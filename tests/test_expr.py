@@ -267,12 +267,20 @@ def test_rejected(text: str) -> None:
         ("exp(x=1)", "a keyword argument is not allowed"),
         ("x" * 2001, "expression too long"),
         ("-" * 60 + "x", "expression nested too deeply"),
+        # a flat chain nests one level per operator, which the message now says
+        ("+".join(["x"] * 60), "expression nested too deeply (more than 50 levels of operations; a chain such as"),
     ],
 )
 def test_error_messages(text: str, message: str) -> None:
     with pytest.raises(ExpressionError) as info:
         parse_expression(text, parameters={"k1": 1.0, "k2": 2.0})
     assert str(info.value).startswith(message)
+
+
+def test_a_long_chain_grouped_in_parentheses_is_accepted() -> None:
+    """What the message advises: 60 terms in ten groups of six nest a dozen levels deep, not sixty."""
+    grouped = "+".join(["(" + "+".join(["x"] * 6) + ")"] * 10)
+    assert_same(parse_expression(grouped)(x=X), 60 * X)
 
 
 def test_multiline_text_is_accepted() -> None:

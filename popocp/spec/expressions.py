@@ -297,7 +297,10 @@ class _Compiler:
 
     def compile(self, node: ast.expr, depth: int) -> _Fn:
         if depth > MAX_DEPTH:
-            raise ExpressionError(f"expression nested too deeply (more than {MAX_DEPTH} levels)")
+            raise ExpressionError(
+                f"expression nested too deeply (more than {MAX_DEPTH} levels of operations; a chain such as "
+                "a + b + c + … counts one level per operator: group its terms in parentheses)"
+            )
         method: Callable[[ast.expr, int], _Fn] | None = getattr(self, f"_{type(node).__name__}", None)
         if method is None:
             what = _NODE_DESCRIPTIONS.get(type(node), f"a {type(node).__name__} expression")
