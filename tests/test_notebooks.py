@@ -164,6 +164,14 @@ def test_animate_selects_states_by_name_and_rejects_unknown_ones():
         with pytest.raises(ValueError, match="unknown state"):
             result.animate(states=["nope"])
         del anim
+        one = result.animate(states="b")  # one name alone is that state (it was read as its letters)
+        assert len(plt.gcf().axes) == 1 and "b" in plt.gcf().axes[0].get_ylabel()
+        del one
+        with pytest.raises(TypeError, match=r"a state is a name or a whole-number index, not 1\.5"):
+            result.animate(states=[1.5])
+        for bad in (float("nan"), -10, 0, float("inf"), True, "80"):
+            with pytest.raises(ValueError, match="interval_ms must be a positive number of milliseconds"):
+                result.animate(interval_ms=bad)
     finally:
         plt.close("all")
         gc.collect()

@@ -11,12 +11,14 @@ popocp stays light.
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
+from popocp.errors import quote, whole_number
 from popocp.plotting import figures as plots
 from popocp.spec.limits import MAX_ANIMATION_FRAMES
 
@@ -43,7 +45,7 @@ def shown_states(result: Result, states: Sequence[str | int] | None = None) -> l
     result
         A solved problem.
     states
-        State names or indices; ``None`` selects every state whose density is
+        State names or indices (one name alone is one state); ``None`` selects every state whose density is
         not identically zero (above :data:`popocp.plotting.figures.EMPTY_DENSITY` at some time).
 
     Returns
@@ -55,18 +57,22 @@ def shown_states(result: Result, states: Sequence[str | int] | None = None) -> l
     ------
     ValueError
         For an unknown state name or an index out of range, or when nothing is left to show.
+    TypeError
+        For an item that is neither a name nor a whole-number index.
     """
     names = result.problem.state_names
     if states is None:
         chosen = plots.states_with_mass(result)
     else:
         chosen = []
-        for item in states:
+        for item in [states] if isinstance(states, str) else states:
             if isinstance(item, str):
                 if item not in names:
                     raise ValueError(f"unknown state {item!r} (states: {', '.join(names)})")
                 chosen.append(names.index(item))
             else:
+                if not whole_number(item):
+                    raise TypeError(f"a state is a name or a whole-number index, not {quote(item)}")
                 index = int(item)
                 if not 0 <= index < len(names):
                     raise ValueError(f"state index {index} out of range (0 to {len(names) - 1})")
@@ -108,6 +114,11 @@ def animate(result: Result, interval_ms: int = 80, states: Sequence[str | int] |
         ``IPython.display.HTML(anim.to_jshtml())``; save it with
         ``anim.save("density.gif")`` (Pillow) or ``.mp4`` (ffmpeg).
 
+    Raises
+    ------
+    ValueError
+        For an ``interval_ms`` that is not a positive number, and as :func:`shown_states`.
+
     Examples
     --------
     >>> anim = result.animate()                          # doctest: +SKIP
@@ -116,6 +127,8 @@ def animate(result: Result, interval_ms: int = 80, states: Sequence[str | int] |
     """
     from matplotlib.animation import FuncAnimation
 
+    if not (isinstance(interval_ms, numbers.Real) and not isinstance(interval_ms, bool) and 0 < interval_ms < math.inf):
+        raise ValueError(f"interval_ms must be a positive number of milliseconds (got {quote(interval_ms)})")
     figure, update = movie(result, states)
 
     def init():
