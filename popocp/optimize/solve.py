@@ -171,8 +171,7 @@ def check_stable_steps(problem: Problem, disc: Discretization, steps: int) -> No
     with np.errstate(over="ignore"):
         courant = problem.interval / steps * disc.stiffness()
     if courant > limit:
-        fewest = math.ceil(problem.interval * disc.stiffness() / limit - 1e-12) if math.isfinite(courant) else None
-        at_least = f"at least {fewest}" if fewest is not None else "far more"
+        at_least = f"at least {disc.rk4_steps(problem.interval, limit)}" if math.isfinite(courant) else "far more"
         raise problem.error(
             ("transcription", "steps_per_interval"),
             f"{steps} per interval give RK4 steps on the {grid_label(disc.grid.shape)}-cell grid a Courant number "
